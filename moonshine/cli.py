@@ -9,18 +9,12 @@ import click
 from . import __version__
 
 
-class _NullBar:
-    def update(self, n=1):
-        pass
-
-    def close(self):
-        pass
-
-
 def _progress_factory(quiet):
     """Progress bars on stderr, shown after one second, only on a terminal."""
     if quiet or not sys.stderr.isatty():
-        return lambda desc, total, **kw: _NullBar()
+        from .pipeline import silent
+
+        return silent
     from tqdm import tqdm
 
     return lambda desc, total, **kw: tqdm(total=total, desc=desc, delay=1.0, file=sys.stderr,

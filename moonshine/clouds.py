@@ -25,10 +25,18 @@ Model
    first day is drawn from the stationary law.
 3. Fractional cover ``c = Phi((z + mu(lat)) / s)``: the fraction of the pixel above the
    cloud threshold when an unresolved, independent small-scale Gaussian component of
-   standard deviation ``s`` (``softness``, default 0.5, relative to the resolved field)
+   standard deviation ``s`` (``softness``, default 1.5, relative to the resolved field)
    is added: the limit of thresholding an infinitely supersampled field.  Then
    ``E[c] = Phi(mu / sqrt(1 + s^2))`` in closed form, and ``mu(lat)`` is set so that
    ``E[c]`` is the zonal climatology :func:`zonal_cover`.
+
+Calibration of ``s``: the amount of cloud variation is what limits the reconstruction,
+so it is tied to a measurement of the very signal moonshine simulates.  Goode et al.
+(2001, GRL 28, 1671) find "large (~5%) daily variations" of the Earth's reflectance in
+BBSO earthshine, from weather.  On the earth-clouds year (Boston, 75 x 30) the night
+means of the cloud term, :func:`nightly_variation`, vary by 8.0% at ``s = 0.5``,
+6.2% at 1.0, 4.9% at 1.5 and 4.3% at 1.75; the default ``s = 1.5`` (per-pixel daily
+cover std 0.20) matches the measured 5%.  The test suite checks it on a month.
 
 Everything is seeded through ``numpy.random.default_rng(seed)`` and reproducible bit for
 bit on one machine; the first ``n`` days do not depend on how many days are drawn.
@@ -46,7 +54,7 @@ MEAN_COVER = 0.64  # the paper (from ISCCP); ISCCP C 0.63, D 0.66-0.68
 CLOUD_ALBEDO = 0.6  # typical clouds 0.4-0.6, optically thick 0.7-0.8
 LIFETIME_DAYS = 3.0  # continent-sized cloud systems (the paper, Sec. 4.1)
 LENGTH_KM = 1000.0
-SOFTNESS = 0.5
+SOFTNESS = 1.5  # calibrated to BBSO's ~5% nightly earthshine variation (docstring)
 
 #: Shape of the zonal mean cloud amount, (latitude deg, cover): ASSUMED round numbers in
 #: the pattern of the ISCCP zonal means (Rossow & Schiffer 1999, BAMS 80, 2261): the
@@ -322,3 +330,16 @@ def deviation_covariance(grid, x_surface, n_days=365, mean_cover=MEAN_COVER,
     return DeviationCovariance(
         sigma=np.array(sigma), length_km=length * radius_km, length_deg=np.degrees(length),
         pixel_sigma=np.array(pix_sigma), factor=np.array(factors), radius_km=radius_km)
+
+
+def nightly_variation(y_cloudy, y_mean, bins):
+    """Standard deviation over bins of the bin-mean relative cloud term (dimensionless).
+
+    ``y_cloudy`` and ``y_mean`` ``(n_obs,)`` the noise-free signal with the night's
+    clouds and with mean clouds; ``bins`` ``(n_obs,)`` the night of each row.  This is
+    the night-to-night change of the apparent reflectance that clouds cause, the
+    quantity Goode et al. (2001) measure as about 5% in BBSO earthshine.
+    """
+    rel = (np.asarray(y_cloudy) - y_mean) / np.asarray(y_mean)
+    _, inv, counts = np.unique(bins, return_inverse=True, return_counts=True)
+    return float(np.std(np.bincount(inv, rel) / counts))

@@ -363,6 +363,9 @@ class Clouds(Strict):
     lifetime_days: float = Field(3.0, gt=0, le=365)
     albedo: float = Field(0.6, ge=0, le=1)
     length_km: float = Field(1000.0, gt=0, le=20000)
+    # Unresolved sub-pixel variance; the default matches BBSO's nightly earthshine
+    # variation (moonshine.clouds.SOFTNESS).
+    softness: float = Field(1.5, gt=0, le=100)
     seed: int = Field(7, ge=0)
 
 

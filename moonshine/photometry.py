@@ -470,10 +470,7 @@ def make_twin_file(path, seed=1963, n_lon=90, n_lat=45, supersample=2, cache_dir
             "noise": {"seed": seed},
             "observations": {"file": str(schedule), "strict": True, "simulate": True},
             "output": {"figures": False, "dir": str(Path(tmp) / "results")}})
-        from .cli import _NullBar
-
-        records = run(exp, cache_dir or Path(tmp) / "cache", until="observe",
-                      progress=lambda *a, **k: _NullBar())
+        records = run(exp, cache_dir or Path(tmp) / "cache", until="observe")
         files = {r["name"]: r["path"] for r in records}
         with h5py.File(files["ephemeris"]) as e, h5py.File(files["transfer"]) as tr, \
                 h5py.File(files["observe"]) as ob:

@@ -34,6 +34,21 @@ RESULT_STAGES = ("report", "sculpture")
 SIMULATE_UNTIL = "observe"
 
 
+class NullBar:
+    """A progress bar that shows nothing (``--quiet``, no terminal, library calls)."""
+
+    def update(self, n=1):
+        pass
+
+    def close(self):
+        pass
+
+
+def silent(desc, total, **kw):
+    """Progress factory that shows nothing: the default of :func:`run`."""
+    return NullBar()
+
+
 @dataclass
 class Stage:
     """One stage: its version, upstream stages and the config sections it reads."""
@@ -172,6 +187,7 @@ def run(exp, cache_dir, until=None, force=False, progress=None, summary=None, ex
     from .executor import LocalExecutor
 
     executor = executor or LocalExecutor()
+    progress = progress or silent
     cache = Cache(cache_dir)
     names = chain(exp, until)
     rows = [r for r in plan(exp, cache) if r["name"] in names]

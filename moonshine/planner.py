@@ -274,7 +274,7 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
     from . import stages as S
     from .config import Plan
     from .inference.priors import gaussian_precision
-    from .pipeline import results_dir, run
+    from .pipeline import results_dir, run, silent
 
     cfg = exp.plan or Plan()
     budget = budget if budget is not None else cfg.budget
@@ -283,8 +283,7 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
     if budget < 1:
         raise ValueError(f"--budget must be a positive number of times or nights, got {budget}")
     nights = cfg.nights if nights is None else nights
-    null = lambda desc, total, **kw: _NullBar()  # noqa: E731
-    bar_factory = progress or null
+    bar_factory = progress or silent
     t0 = time.perf_counter()
     cand = candidates_experiment(exp)
     records = run(cand, cache_dir, until="scene", progress=bar_factory)
@@ -410,14 +409,6 @@ def _sites(eph, time_index):
         labels = json.loads(eph.attrs["sites"])
         return np.array([labels[i] for i in site])
     return np.array([v.decode() if isinstance(v, bytes) else str(v) for v in site])
-
-
-class _NullBar:
-    def update(self, n=1):
-        pass
-
-    def close(self):
-        pass
 
 
 def _resolution(rows, sigma, grid, lam, Qp):

@@ -81,7 +81,8 @@ def build_scene(scene, grid, bin_day=None, base_dir=None):
     """The scene stage: ``(arrays, attrs)`` from the config's ``scene`` section.
 
     ``scene``: dict (or model) with ``body``, ``truth``, ``bands`` and optional
-    ``clouds`` (``mean_cover``, ``lifetime_days``, ``albedo``, ``length_km``, ``seed``).
+    ``clouds`` (``mean_cover``, ``lifetime_days``, ``albedo``, ``length_km``, ``softness``,
+    ``seed``).
     ``bin_day``: integer day index (days since the start of the run) of each bin; with
     clouds it yields ``x_bins`` (bins x bands x pixels), the map under that day's cover.
 
@@ -104,6 +105,7 @@ def build_scene(scene, grid, bin_day=None, base_dir=None):
     params = dict(mean_cover=float(cfg.get("mean_cover", clouds.MEAN_COVER)),
                   lifetime_days=float(cfg.get("lifetime_days", clouds.LIFETIME_DAYS)),
                   length_km=float(cfg.get("length_km", clouds.LENGTH_KM)),
+                  softness=float(cfg.get("softness", clouds.SOFTNESS)),
                   seed=int(cfg.get("seed", 7)))
     albedo = float(cfg.get("albedo", clouds.CLOUD_ALBEDO))
     radius = BODY_RADIUS_KM.get(body, clouds.EARTH_RADIUS_KM)

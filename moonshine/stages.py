@@ -187,7 +187,7 @@ def transfer_stage(ctx, out):
 
 # --- scene, observe -----------------------------------------------------------------
 
-@stage("scene", "1", upstream=("ephemeris", "observability"), sections=("grid", "scene"))
+@stage("scene", "2", upstream=("ephemeris", "observability"), sections=("grid", "scene"))
 def scene_stage(ctx, out):
     from .scene import build_scene
 
@@ -239,7 +239,7 @@ def _noisy(y_clean, levels, seed, stream=0):
     return y_all, sigma_all
 
 
-@stage("observe", "1", upstream=("transfer", "scene"), sections=("noise",))
+@stage("observe", "2", upstream=("transfer", "scene"), sections=("noise",))
 def observe_stage(ctx, out):
     exp = ctx.exp
     tr, sc = ctx.inputs["transfer"], ctx.inputs["scene"]
@@ -255,6 +255,7 @@ def observe_stage(ctx, out):
     if x_bins is not None:
         # The cloud baseline (Fig. 6d): the same times observed with the mean-cloud map.
         y_mean = _clean_signal(tr["A"], sc["x_true"][:])
+        out["y_mean_clean"] = y_mean
         out["y_mean_levels"], out["sigma_mean_levels"] = _noisy(y_mean, levels, exp.noise.seed,
                                                                 stream=1)
     out.attrs["psnr_db"] = levels
@@ -360,7 +361,7 @@ def cloud_covariance(exp, grid, x_surface):
     if m.sigma_t == "from-clouds":
         dv = deviation_covariance(grid, x_surface, n_days=365, mean_cover=c.mean_cover,
                                   lifetime_days=c.lifetime_days, length_km=c.length_km,
-                                  albedo=c.albedo, seed=c.seed + 1)
+                                  albedo=c.albedo, seed=c.seed + 1, softness=c.softness)
         return [{"factor": f} for f in dv.factor], {
             "sigma_t": dv.sigma.tolist(), "length_deg": dv.length_deg.tolist(),
             "source": f"independent cloud realization (seed {c.seed + 1}), empirical factor"}
@@ -565,6 +566,25 @@ def write_figures(fig_dir, exp, grid, tr, eph, ob, x_true, x_hat, x_std, met, se
         plots.visibility_figure(fig_dir / "visible_regions.png", grid, x_true[0], rows, labels)
 
 
+def cloud_statistics(sc, ob, bins, grid):
+    """The simulated clouds' statistics on the observed nights, against what they match.
+
+    ``mean_cover``: the area-weighted cover (ISCCP / the paper: 0.64);
+    ``pixel_cover_std``: the day-to-day std of one pixel's cover, area-averaged;
+    ``nightly_variation``: the night-to-night std of the clouds' relative effect on the
+    signal (BBSO earthshine: about 5%, Goode et al. 2001), first band.
+    """
+    from .clouds import nightly_variation
+
+    cover = sc["cover_bins"][:]
+    area = grid.solid_angle / grid.solid_angle.sum()
+    return {"mean_cover": float(cover.mean(axis=0) @ area),
+            "pixel_cover_std": float(cover.std(axis=0) @ area),
+            "nightly_variation": nightly_variation(ob["y_clean"][0], ob["y_mean_clean"][0],
+                                                   bins),
+            "softness": float(sc.attrs["softness"])}
+
+
 def identifiability(A, grid, strength):
     """Resolution matrix ``R = Sigma A^T A / eta^2`` of the white-noise Gaussian model.
 
@@ -598,7 +618,7 @@ def write_fits(path, grid, x, band_names, what):
     return path
 
 
-@stage("report", "5", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
+@stage("report", "6", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
                                  "reconstruct"), sections=("output",))
 def report_stage(ctx, out):
     import time
@@ -641,6 +661,8 @@ def report_stage(ctx, out):
                "seconds": seconds, "report_key": ctx.keys[ctx.name], **provenance(exp)}
     if len(runs) > 1:
         metrics["runs"] = runs
+    if "y_mean_clean" in ob:
+        metrics["clouds"] = cloud_statistics(sc, ob, tr["bin"][:], grid)
     res = identifiability(tr["A"], grid, diags[0]["gaussian_strength"])
     if res is not None:
         metrics["identifiability"] = res[1]

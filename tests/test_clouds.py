@@ -129,3 +129,46 @@ def test_deviation_covariance_uniform_surface():
     dense = dv.dense(grid)
     np.testing.assert_allclose(np.diag(dense), dv.sigma[0] ** 2)
     assert dv.factor.shape == (1, grid.n_pix, 2000)
+
+
+@pytest.fixture(scope="module")
+def clouds_run(tmp_path_factory):
+    """configs/earth-clouds.yaml over four months, Gaussian prior: metrics.json."""
+    import json
+
+    import yaml
+
+    from moonshine import config, pipeline
+
+    from .conftest import ROOT
+
+    work = tmp_path_factory.mktemp("clouds")
+    cfg = yaml.safe_load((ROOT / "configs" / "earth-clouds.yaml").read_text())
+    cfg["time"]["stop"] = "2010-05-01T00:00:00Z"
+    cfg["reconstruction"]["prior"] = "gaussian"
+    cfg["output"] = {"figures": True, "fits": False, "dir": str(work / "results")}
+    path = work / "clouds.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    pipeline.run(config.load(path), work / "cache")
+    return json.loads((work / "results" / "metrics.json").read_text()), work / "results"
+
+
+def test_nightly_earthshine_variation_matches_bbso(clouds_run):
+    """Goode et al. (2001, GRL 28, 1671): BBSO earthshine shows ~5% daily variations of
+    the Earth's reflectance from weather; the simulated clouds' night-to-night effect on
+    the same signal is of that order (4.9% over the year; a third of it is sampled here)."""
+    stats = clouds_run[0]["clouds"]
+    assert 0.03 < stats["nightly_variation"] < 0.07
+    assert stats["mean_cover"] == pytest.approx(0.64, abs=0.03)
+    assert 0.1 < stats["pixel_cover_std"] < 0.3
+
+
+def test_three_variants_are_scored_against_the_mean_cloud_map(clouds_run):
+    """Fig. 6 (d)-(f): baseline, i.i.d. and marginalized runs; marginalizing the nights'
+    clouds beats treating them as i.i.d. noise by far more than the 3 dB asked."""
+    metrics, results = clouds_run
+    by = {r["variant"]: r for r in metrics["runs"]}
+    assert set(by) == {"baseline", "iid", "marginalized"}
+    assert by["marginalized"]["psnr_db"] > by["iid"]["psnr_db"] + 3.0
+    assert by["baseline"]["psnr_db"] > by["marginalized"]["psnr_db"]
+    assert (results / "figures" / "clouds.png").stat().st_size > 0

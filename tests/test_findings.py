@@ -17,14 +17,6 @@ from .conftest import ROOT
 PERIODS = ("night", "week", "month", "year")
 
 
-class _Bar:
-    def update(self, n=1):
-        pass
-
-    def close(self):
-        pass
-
-
 def _run(name, tmp_path, coarse, grid=(24, 12)):
     data = yaml.safe_load((ROOT / "configs" / f"earth-{name}.yaml").read_text())
     if coarse:
@@ -32,7 +24,7 @@ def _run(name, tmp_path, coarse, grid=(24, 12)):
         data["time"]["step"] = "15min"
     data["output"] = {"figures": False, "dir": str(tmp_path / "results" / name)}
     exp = config.Experiment.model_validate(data)
-    pipeline.run(exp, tmp_path / "cache", progress=lambda *a, **k: _Bar())
+    pipeline.run(exp, tmp_path / "cache")
     return json.loads((tmp_path / "results" / name / "metrics.json").read_text())
 
 
