@@ -17,10 +17,17 @@ All functions broadcast over arrays of any shape.  For compiled kernels the Hapk
 is also exposed as branch-free scalar arithmetic (:func:`hapke_core` and its helpers),
 valid for ``mu0, mu > 0``; these functions are registered with numba, so they can be
 called from inside any ``numba.njit`` function, and ``numba.njit(hapke_core)`` compiles.
+:func:`simd_exp`, :func:`simd_log` and :func:`simd_atan` are elementary functions that
+LLVM can vectorize, for compiled loops (numba's own call libm one value at a time).
 """
 
+import math
+
+import numba
 import numpy as np
-from numba.extending import register_jitable
+from llvmlite import ir
+from numba import types
+from numba.extending import intrinsic, register_jitable
 
 #: Guards denominators of the compiled cores against exact zeros (numba raises on 1/0).
 _TINY = 1e-300
@@ -56,6 +63,190 @@ def minnaert(cos_i, cos_e, cos_g=None, k=MINNAERT_K_MARS):
     ok = _lit_and_seen(cos_i, cos_e)
     prod = np.where(ok, np.asarray(cos_i, dtype=float) * cos_e, 1.0)
     return np.where(ok, 0.5 * prod ** (k - 1.0), 0.0)
+
+
+# --- Branch-free elementary functions for compiled kernels ------------------------------
+# numba calls libm for exp, log and atan one value at a time (~10-20 ns each): LLVM has no
+# vector versions of them without Intel's SVML, which the pip builds of llvmlite lack.
+# Written as polynomials, selects and bit operations, loops calling these functions are
+# vectorized by LLVM (AVX2/AVX-512), ~1.5 ns a value.  Accuracy: within 3 ulp of numpy
+# (the tests compare them over their whole domains).  Divisions and square roots are
+# the slowest vector instructions (~8-12 cycles for 4 doubles, on one unit), so these
+# functions use at most one division each, and several reciprocals share one division
+# where they can (``1/a = b * (1/(a b))``).
+# Compiled code only (numba intrinsics); loops should be compiled with
+# ``error_model="numpy"``, so that divisions carry no zero check (which stops vectorizing).
+
+
+def _inline_jit(func):
+    """``numba.njit`` inlined at numba-IR level into every caller: LLVM's inliner keeps
+    a function this size out of line once it has two call sites, and a call in a loop
+    stops its vectorization."""
+    return numba.njit(inline="always", error_model="numpy")(func)
+
+
+@intrinsic
+def _float_bits(typingctx, x):
+    """The IEEE-754 bits of a float64 as an int64 (a bit cast, no conversion)."""
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.IntType(64))
+    return types.int64(types.float64), codegen
+
+
+@intrinsic
+def _bits_float(typingctx, n):
+    """The float64 whose IEEE-754 bits are the int64 ``n``."""
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.DoubleType())
+    return types.float64(types.int64), codegen
+
+
+_LOG2E = 1.0 / math.log(2.0)
+# Cody & Waite split of ln 2 (Cephes exp.c): _LN2_HI has few bits, so n * _LN2_HI is exact.
+_LN2_HI = 6.93145751953125e-1
+_LN2_LO = 1.42860682030941723212e-6
+#: Below this, :func:`simd_exp` is 0 (exp(-708) = 3e-308: subnormal results are dropped).
+EXP_FLUSH = -708.0
+_INV_FACT = tuple(1.0 / math.factorial(k) for k in range(14))
+
+
+@_inline_jit
+def simd_exp(x):
+    """``exp(x)`` for ``x <= 709``, vectorizable; 0 for ``x < EXP_FLUSH`` (-708).
+
+    ``exp(x) = 2^n exp(r)`` with ``n = round(x / ln 2)``, ``|r| <= ln(2)/2`` (Cody & Waite
+    1980 reduction, Cephes constants), ``exp(r)`` by its Taylor series to degree 13
+    (truncation < 5e-18 relative) and ``2^n`` assembled from its exponent bits.
+    No division.
+    """
+    xc = max(x, EXP_FLUSH)
+    n = np.floor(xc * _LOG2E + 0.5)
+    r = xc - n * _LN2_HI - n * _LN2_LO
+    c = _INV_FACT
+    p = c[13]
+    p = p * r + c[12]
+    p = p * r + c[11]
+    p = p * r + c[10]
+    p = p * r + c[9]
+    p = p * r + c[8]
+    p = p * r + c[7]
+    p = p * r + c[6]
+    p = p * r + c[5]
+    p = p * r + c[4]
+    p = p * r + c[3]
+    p = p * r + c[2]
+    p = p * r + 1.0
+    p = p * r + 1.0
+    two_n = _bits_float((np.int64(n) + 1023) << 52)
+    return p * two_n if x >= EXP_FLUSH else 0.0
+
+
+_SQRT2 = math.sqrt(2.0)
+_LN2 = math.log(2.0)
+_MANTISSA = 0x000FFFFFFFFFFFFF
+_ONE_BITS = 0x3FF0000000000000
+
+
+@_inline_jit
+def _log_split(x):
+    """``(e, m)`` with ``x = 2^e m``, ``m`` in ``[sqrt(1/2), sqrt(2))``, read from the bits
+    of a positive, finite, normal ``x``."""
+    b = _float_bits(x)
+    e = (b >> 52) - 1023
+    m = _bits_float((b & _MANTISSA) | _ONE_BITS)  # in [1, 2)
+    big = m > _SQRT2
+    return np.float64(e + 1 if big else e), (0.5 * m if big else m)
+
+
+@_inline_jit
+def _log_series(e, s):
+    """``e ln 2 + 2 atanh(s)``, ``2 atanh(s) = 2 (s + s^3/3 + ... + s^23/23)`` for
+    ``|s| <= 0.172`` (truncation < 2e-18)."""
+    z = s * s
+    p = 1.0 / 23.0
+    p = p * z + 1.0 / 21.0
+    p = p * z + 1.0 / 19.0
+    p = p * z + 1.0 / 17.0
+    p = p * z + 1.0 / 15.0
+    p = p * z + 1.0 / 13.0
+    p = p * z + 1.0 / 11.0
+    p = p * z + 1.0 / 9.0
+    p = p * z + 1.0 / 7.0
+    p = p * z + 1.0 / 5.0
+    p = p * z + 1.0 / 3.0
+    return e * _LN2 + (2.0 * s + 2.0 * s * (z * p))
+
+
+@_inline_jit
+def simd_log(x):
+    """Natural logarithm of a positive, finite, normal float64, vectorizable.
+
+    ``x = 2^e m`` with ``m`` in ``[sqrt(1/2), sqrt(2))`` (from the bits), then
+    ``ln m = 2 atanh(s)``, ``s = (m - 1)/(m + 1)``, by its series.  One division.
+    """
+    e, m = _log_split(x)
+    return _log_series(e, (m - 1.0) / (m + 1.0))
+
+
+@_inline_jit
+def simd_log_pair(x, y):
+    """``(ln x, ln y)`` as :func:`simd_log`, the two sharing one division."""
+    ex, mx = _log_split(x)
+    ey, my = _log_split(y)
+    inv = 1.0 / ((mx + 1.0) * (my + 1.0))
+    return (_log_series(ex, (mx - 1.0) * (my + 1.0) * inv),
+            _log_series(ey, (my - 1.0) * (mx + 1.0) * inv))
+
+
+# Cephes atan.c (S. L. Moshier, "Methods and programs for mathematical functions", 1989):
+# atan(t) = t + t z P(z)/Q(z), z = t^2, |t| <= 0.66 after range reduction.
+_ATAN_P = (-8.750608600031904122785e-1, -1.615753718733365076637e1,
+           -7.500855792314704667340e1, -1.228866684490136173410e2,
+           -6.485021904942025371773e1)
+_ATAN_Q = (2.485846490142306297962e1, 1.650270098316988542046e2,
+           4.328810604912902668951e2, 4.853903996359136964868e2,
+           1.945506571482613964425e2)
+_TAN_3PI_8 = 2.41421356237309504880
+_MOREBITS = 6.123233995736765886130e-17  # pi/2 - fl(pi/2)
+
+
+@_inline_jit
+def simd_atan(x):
+    """``atan(x)`` for ``x >= 0`` (up to +inf), vectorizable: Cephes' algorithm.
+
+    Cephes reduces ``x > tan(3 pi/8)`` to ``pi/2 + atan(-1/x)`` and ``x > 0.66`` to
+    ``pi/4 + atan((x - 1)/(x + 1))``, then ``atan(t) = t + t z P(z)/Q(z)``.  With the
+    reduced argument kept as a fraction ``t = u/v`` and ``P``, ``Q`` evaluated as
+    homogeneous polynomials in ``(u^2, v^2)``, ``atan(t) = u (Q~ + u^2 P~)/(v Q~)``: one
+    division.  ``v`` is capped at 1e20 (beyond, ``atan(x) = pi/2`` in float64).
+    """
+    big = x > _TAN_3PI_8
+    mid = x > 0.66
+    u = -1.0 if big else (x - 1.0 if mid else x)
+    v = min(x, 1e20) if big else (x + 1.0 if mid else 1.0)
+    base = 0.5 * np.pi if big else (0.25 * np.pi if mid else 0.0)
+    extra = _MOREBITS if big else (0.5 * _MOREBITS if mid else 0.0)
+    u2, v2 = u * u, v * v
+    v4 = v2 * v2
+    v6 = v4 * v2
+    v8 = v4 * v4
+    p, q = _ATAN_P, _ATAN_Q
+    pp = (((p[0] * u2 + p[1] * v2) * u2 + p[2] * v4) * u2 + p[3] * v6) * u2 + p[4] * v8
+    qq = ((((u2 + q[0] * v2) * u2 + q[1] * v4) * u2 + q[2] * v6) * u2 + q[3] * v8) * u2
+    qq = qq + q[4] * (v8 * v2)
+    return base + (u * (qq + u2 * pp) / (v * qq) + extra)
+
+
+@_inline_jit
+def h_inverse_pair_simd(x, y, w):
+    """``(1/H(x), 1/H(y))`` of :func:`h_function` for ``x, y > 0``, vectorizable, with two
+    divisions in all (the two ratios ``(1 + x)/x`` share one, the two logarithms one)."""
+    gamma = np.sqrt(1.0 - w)
+    r0 = (1.0 - gamma) / (1.0 + gamma)
+    inv = 1.0 / max(x * y, 1e-300)
+    lx, ly = simd_log_pair((1.0 + x) * y * inv, (1.0 + y) * x * inv)
+    return (1.0 - w * x * (r0 + 0.5 * (1.0 - 2.0 * r0 * x) * lx),
+            1.0 - w * y * (r0 + 0.5 * (1.0 - 2.0 * r0 * y) * ly))
 
 
 # --- Hapke: branch-free scalar-compatible pieces -------------------------------------

@@ -173,3 +173,66 @@ def test_get_brdf_dispatch_and_errors():
         get_brdf("phong")
     with pytest.raises(ValueError, match="unknown parameters"):
         get_brdf("hapke", omega=0.2)
+
+
+def _elementwise(func):
+    """A compiled loop applying the jit-only scalar ``func`` to an array."""
+    @numba.njit(error_model="numpy")
+    def loop(x):
+        out = np.empty(x.size)
+        for k in range(x.size):
+            out[k] = func(x[k])
+        return out
+    return loop
+
+
+@numba.njit(error_model="numpy")
+def _log_pairs(x, y):
+    a, b = np.empty(x.size), np.empty(x.size)
+    for k in range(x.size):
+        a[k], b[k] = brdf.simd_log_pair(x[k], y[k])
+    return a, b
+
+
+@numba.njit(error_model="numpy")
+def _h_inverse_pairs(x, y, w):
+    a, b = np.empty(x.size), np.empty(x.size)
+    for k in range(x.size):
+        a[k], b[k] = brdf.h_inverse_pair_simd(x[k], y[k], w)
+    return a, b
+
+
+def _ulps(got, ref):
+    """Largest relative difference in units of float64 epsilon (exact where ref is 0)."""
+    zero = ref == 0
+    assert np.array_equal(got[zero], ref[zero])
+    return np.max(np.abs(got - ref)[~zero] / np.abs(ref[~zero])) / np.finfo(float).eps
+
+
+def test_simd_exp_log_atan_agree_with_numpy():
+    """The vectorizable elementary functions of the compiled kernels are numpy's to a few
+    ulp over their whole domains (exp: 0 below EXP_FLUSH; atan: up to +inf)."""
+    rng = np.random.default_rng(11)
+    x = np.concatenate([-rng.uniform(0, 1, 100000), rng.uniform(brdf.EXP_FLUSH, 709, 100000),
+                        -(10.0 ** rng.uniform(-300, 2.85, 100000)), [0.0, brdf.EXP_FLUSH]])
+    assert _ulps(_elementwise(brdf.simd_exp)(x), np.exp(x)) < 2
+    assert np.all(_elementwise(brdf.simd_exp)(np.array([-708.5, -1e300, -np.inf])) == 0.0)
+    x = np.concatenate([rng.uniform(0.5, 3, 100000), 10.0 ** rng.uniform(-307, 308, 100000),
+                        [1.0, 2.0, math.sqrt(2.0), np.finfo(float).max, np.finfo(float).tiny]])
+    assert _ulps(_elementwise(brdf.simd_log)(x), np.log(x)) < 3
+    y = 10.0 ** rng.uniform(-307, 308, x.size)
+    lx, ly = _log_pairs(x, y)
+    assert _ulps(lx, np.log(x)) < 4 and _ulps(ly, np.log(y)) < 4
+    x = np.concatenate([rng.uniform(0, 3, 100000), 10.0 ** rng.uniform(-300, 300, 100000),
+                        [0.66, 2.414213562373095, 1e20, np.inf]])
+    got = _elementwise(brdf.simd_atan)(x)
+    assert _ulps(got, np.arctan(x)) < 2 and _elementwise(brdf.simd_atan)(np.zeros(1))[0] == 0
+
+
+@pytest.mark.parametrize("w", [0.1, 0.21, 0.9, 0.99])
+def test_h_inverse_pair_is_h_function(w):
+    rng = np.random.default_rng(5)
+    x, y = rng.uniform(1e-4, 1.5, 20000), rng.uniform(1e-4, 1.5, 20000)
+    dx, dy = _h_inverse_pairs(x, y, w)
+    np.testing.assert_allclose(dx, 1 / h_function(x, w), rtol=2e-15)
+    np.testing.assert_allclose(dy, 1 / h_function(y, w), rtol=2e-15)

@@ -113,23 +113,66 @@ def loop_rows(sun, moon, obs, erot, mrot, grid, lat_deg, lon_deg, t_index):
     return np.array(rows)
 
 
-def test_hoisted_hapke_equals_brdf():
-    """The kernel's split Hapke (emission terms hoisted) is brdf.hapke_core, case by case."""
-    rng = np.random.default_rng(3)
-    w, b0, h, xi, tan_t = es._hapke_args(None)
-    chi = 1.0 / math.sqrt(1.0 + math.pi * tan_t**2)
-    # Generic directions, and the earthshine regime (g < 2 deg, limb points).
-    mu0 = np.concatenate([rng.uniform(0.02, 1.0, 300), rng.uniform(0.2, 0.5, 300)])
-    mu = np.concatenate([rng.uniform(0.02, 1.0, 300), rng.uniform(0.2, 0.5, 300)])
-    g = np.concatenate([rng.uniform(0.0, 3.0, 300), rng.uniform(0.0, 0.035, 300)])
-    cos_g = np.cos(np.clip(g, np.abs(np.arccos(mu0) - np.arccos(mu)),
-                           np.arccos(mu0) + np.arccos(mu)))  # a realisable phase angle
+def _hapke_cases(seed=3):
+    """``(mu0, mu, cos_g)``: generic directions, the earthshine regime (g < 2 deg, limb
+    points), grazing incidence, and the edge cases i = e, psi = 0, psi = pi, g = 0."""
+    rng = np.random.default_rng(seed)
+    mu0 = np.concatenate([rng.uniform(0.02, 1.0, 300), rng.uniform(0.2, 0.5, 300),
+                          rng.uniform(1e-6, 0.02, 100)])
+    mu = np.concatenate([rng.uniform(0.02, 1.0, 300), rng.uniform(0.2, 0.5, 300),
+                         rng.uniform(0.2, 0.5, 100)])
+    g = np.concatenate([rng.uniform(0.0, 3.0, 300), rng.uniform(0.0, 0.035, 300),
+                        rng.uniform(0.0, 3.0, 100)])
+    i, e = np.arccos(mu0), np.arccos(mu)
+    g = np.clip(g, np.abs(i - e), i + e)  # a realisable phase angle
     mu[0] = mu0[0]  # the blended case i = e
-    ref = hapke(mu0, mu, cos_g)
-    got = [es._hapke_given_emission(a, c, b, *es._hapke_emission_terms(b, tan_t, chi),
-                                    w, b0, h, xi, tan_t, chi)
+    g[1], g[2] = abs(i[1] - e[1]), i[2] + e[2]  # psi = 0 and psi = pi
+    mu[3], g[3] = mu0[3], 0.0  # i = e, g = 0
+    return mu0, mu, np.cos(g)
+
+
+HAPKE_VARIANTS = [None, {"theta_bar_deg": 0.0},
+                  {"w": 0.9, "b0": 0.5, "h": 0.2, "xi": 0.3, "theta_bar_deg": 35.0}]
+
+
+@pytest.mark.parametrize("params", HAPKE_VARIANTS)
+@pytest.mark.parametrize("form", ["_hapke_given_emission", "_hapke_simd"])
+def test_hoisted_hapke_equals_brdf(params, form):
+    """The kernels' split Hapke (emission terms hoisted; for the SIMD kernel also
+    branch-free, one fraction, polynomial exp/log/atan) is brdf.hapke_core, case by case."""
+    w, b0, h, xi, tan_t = es._hapke_args(params)
+    chi = 1.0 / math.sqrt(1.0 + math.pi * tan_t**2)
+    mu0, mu, cos_g = _hapke_cases()
+    ref = hapke(mu0, mu, cos_g, **(params or {}))
+    got = [getattr(es, form)(a, c, b, *es._hapke_emission_terms(b, tan_t, chi),
+                             w, b0, h, xi, tan_t, chi)
            for a, b, c in zip(mu0, mu, cos_g, strict=True)]
     np.testing.assert_allclose(got, ref, rtol=1e-13, atol=0)
+
+
+@pytest.mark.parametrize("params", HAPKE_VARIANTS)
+def test_vectorized_pair_loop_equals_brdf(params):
+    """The SIMD loop of the kernel (fused multiply-adds, two passes) for one lunar point:
+    acc += weight * f_hapke where the weight is positive, nothing elsewhere."""
+    w, b0, h, xi, tan_t = es._hapke_args(params)
+    chi = 1.0 / math.sqrt(1.0 + math.pi * tan_t**2)
+    mu0, _, cos_g = _hapke_cases()
+    mu = 0.37  # one point: one emission direction
+    cos_g = np.cos(np.clip(np.arccos(cos_g), np.abs(np.arccos(mu0) - np.arccos(mu)),
+                           np.arccos(mu0) + np.arccos(mu)))
+    n = mu0.size
+    emit = es._hapke_emission_terms(mu, tan_t, chi)
+    sin0, cos_psi = np.empty(n), np.empty(n)
+    for j in range(n):
+        sin0[j], cos_psi[j] = es._incidence_terms(mu0[j], cos_g[j], mu, emit[0])
+    weight_n = np.where(np.arange(n) % 7 == 3, 0.0, 2.0)
+    weight_d = np.full(n, 4.0)
+    acc = np.ones(n)
+    es._accumulate_pairs(n - 1, acc, weight_n, weight_d, mu0, sin0, cos_g, cos_psi, mu,
+                         *emit, w, b0, h, xi, tan_t, chi, *np.empty((4, n)))
+    expect = 1.0 + np.where(weight_n > 0, 0.5 * hapke(mu0, mu, cos_g, **(params or {})), 0.0)
+    expect[-1] = 1.0  # beyond n
+    np.testing.assert_allclose(acc, expect, rtol=1e-13, atol=0)
 
 
 def test_bbso10_points():
