@@ -19,6 +19,7 @@ from pydantic import (
     PrivateAttr,
     ValidationError,
     field_validator,
+    model_serializer,
     model_validator,
 )
 
@@ -391,8 +392,27 @@ class Scene(Strict):
 
 
 class Noise(Strict):
+    """Simulated measurement noise.
+
+    ``realizations``: independent repeats of the simulated measurement (rim and planet
+    kinds): repeat ``j >= 1`` redraws the noise of level ``k`` from
+    ``default_rng([seed, k, j])`` and, in planet experiments, each ``random`` subset of
+    times from ``default_rng([sampling.seed, j])``; repeat 0 is the single-realization
+    experiment.  ``metrics.json`` then reports per run the mean over the repeats and
+    their spread.  Left out of the serialized config when 1, so the cache keys of
+    single-realization experiments do not depend on it.
+    """
+
     psnr_db: Any = 60.0
     seed: int = Field(1, ge=0)
+    realizations: int = Field(1, ge=1, le=1000)
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler):
+        data = handler(self)
+        if self.realizations == 1:
+            data.pop("realizations", None)
+        return data
 
     @field_validator("psnr_db")
     @classmethod
@@ -531,6 +551,8 @@ class Experiment(Strict):
         if self.kind == "rim" and not isinstance(self.target.sample_points, RimSampling):
             raise ValueError("a rim experiment needs target.sample_points: "
                              "{lines, points, resolution_arcsec}")
+        if self.noise.realizations > 1 and self.kind not in ("rim", "planet"):
+            raise ValueError("noise.realizations > 1 is for kinds rim and planet")
         return self
 
     @field_validator("sculpture")

@@ -109,3 +109,48 @@ def hemisphere_metrics(x_hat, x_true, grid, mask=None):
         name: map_metrics(x_hat, x_true, grid, base & longitude_mask(grid, lo, hi))
         for name, (lo, hi) in {"west": (-180.0, 0.0), "east": (0.0, 180.0)}.items()
     }
+
+
+def summarize_realizations(results, spread_keys=("psnr_db", "pearson_r", "ssim")):
+    """Mean of metric dicts over independent realizations of an experiment, and a spread.
+
+    One simulated experiment is one draw of a random variable (its noise, its random
+    subset of times); its expected quality is estimated by the mean over independent
+    repeats, with the standard error of that mean.  ``results``: one dict per
+    realization, all with the nesting of the first.  Numbers (and lists of numbers of one
+    length) are averaged, nested dicts recursively; other values are taken from the
+    first.  Returns ``(mean, spread)``: ``spread`` maps each key of ``spread_keys``
+    present at the top level to ``{"std", "sem", "min", "max", "n"}``: the sample
+    standard deviation (``ddof=1``; 0 for one realization), the standard error of the
+    mean ``std / sqrt(n)``, and the extremes.
+    """
+    results = list(results)
+    if not results:
+        raise ValueError("no realizations to summarize")
+
+    def numeric(v):
+        return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
+
+    def mean_of(values):
+        first = values[0]
+        if isinstance(first, dict):
+            return {k: mean_of([v[k] for v in values]) if all(isinstance(v, dict) and k in v
+                                                               for v in values) else first[k]
+                    for k in first}
+        if numeric(first) and all(numeric(v) for v in values):
+            if all(isinstance(v, (int, np.integer)) for v in values) and len(set(values)) == 1:
+                return int(first)  # counts shared by all realizations stay integers
+            return float(np.mean(np.asarray(values, float)))
+        if (isinstance(first, (list, tuple)) and first and all(numeric(x) for x in first)
+                and all(isinstance(v, (list, tuple)) and len(v) == len(first) for v in values)):
+            return np.mean(np.asarray(values, float), axis=0).tolist()
+        return first
+
+    spread = {}
+    for key in spread_keys:
+        if key in results[0] and all(numeric(r.get(key)) for r in results):
+            v = np.array([r[key] for r in results], float)
+            std = float(np.std(v, ddof=1)) if len(v) > 1 else 0.0
+            spread[key] = {"std": std, "sem": float(std / np.sqrt(len(v))), "min": float(v.min()),
+                           "max": float(v.max()), "n": len(v)}
+    return mean_of(results), spread

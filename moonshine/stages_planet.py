@@ -10,19 +10,25 @@ solver, the scores, the atomic publishing of results).
   observatory decides the altitude limits).  The file's rows are stored with it.
 * ``observability``: the generic stage (plausible = planet above the minimum altitude,
   Sun below the maximum altitude).
-* ``transfer``: selects, per entry of ``target.sampling``, ``n`` plausible times
-  (``uniform``: evenly spread over all of them; ``random``: a seeded, nested subset;
-  ``all``), builds ``A`` once over the union of the selections and applies the optional
-  per-observation phase correction (``target.phase_correction``).
+* ``transfer``: selects, per entry of ``target.sampling`` and per realization
+  (``noise.realizations``), ``n`` plausible times (``uniform``: evenly spread over all of
+  them, the same in every realization; ``random``: a seeded, nested subset, redrawn per
+  realization; ``all``), builds ``A`` once over the union of the selections and applies
+  the optional per-observation phase correction (``target.phase_correction``).
 * ``observe``: simulated observations at ``noise.psnr_db`` (``sigma`` per run from the
-  run's own brightest observation, one noise draw per row shared by the runs), or the
-  file's values and uncertainties (``observations.simulate`` replaces the values by a
-  simulation with the file's relative uncertainties).
-* ``reconstruct``: one reconstruction per run (sampling x noise level) and band, from
-  normal equations accumulated over that band's rows, whitened by each row's sigma.
+  run's own brightest observation; the noise is drawn per plausible time, level and
+  realization, ``default_rng([noise.seed, level])`` or ``[noise.seed, level, j]`` for a
+  repeat ``j >= 1``, so a time's noise is the same in every run that observes it), or
+  the file's values and uncertainties (``observations.simulate`` replaces the values by
+  a simulation with the file's relative uncertainties).
+* ``reconstruct``: one reconstruction per run (sampling x realization x noise level) and
+  band, from normal equations accumulated over that band's rows, whitened by each row's
+  sigma.
 * ``report``: ``metrics.json`` with ``runs`` (``sampling``, ``n``, ``psnr_db``,
-  ``pearson_r``, ``ssim``, ``lon_profile_r``), tables ``runs.csv`` / ``runs.md``, and
-  figures (a row of maps, longitude profiles, contribution maps, false colour).
+  ``pearson_r``, ``ssim``, ``lon_profile_r``; with several realizations their means, a
+  ``spread`` and the ``per_realization`` values), tables ``runs.csv`` / ``runs.md``, and
+  figures (a row of maps, longitude profiles, contribution maps, false colour; maps of
+  realization 0).
 """
 
 import hashlib
@@ -162,13 +168,14 @@ def planet_ephemeris_stage(ctx, out):
 
 # --- transfer ----------------------------------------------------------------------------
 
-def select_times(n_plausible, sampling):
+def select_times(n_plausible, sampling, realization=0):
     """Indices (sorted) into the plausible times chosen by one ``target.sampling`` entry.
 
     ``uniform``: the times at the centres of ``n`` equal shares of the plausible list
     (evenly spread over all plausible times, not over the calendar); ``random``:
-    the first ``n`` of a seeded permutation, so samplings with one seed are nested;
-    ``all``: every plausible time.
+    the first ``n`` of a seeded permutation (``default_rng(seed)``, or
+    ``default_rng([seed, realization])`` for a repeat ``realization >= 1``), so samplings
+    with one seed are nested within a realization; ``all``: every plausible time.
     """
     if sampling.kind == "all":
         return np.arange(n_plausible)
@@ -179,7 +186,9 @@ def select_times(n_plausible, sampling):
                          "the observability limits)")
     if sampling.kind == "uniform":
         return np.floor((np.arange(n) + 0.5) * n_plausible / n).astype(np.int64)
-    perm = np.random.default_rng(sampling.seed).permutation(n_plausible)
+    rng = np.random.default_rng(sampling.seed if realization == 0
+                                else [sampling.seed, realization])
+    perm = rng.permutation(n_plausible)
     return np.sort(perm[:n])
 
 
@@ -190,19 +199,34 @@ def samplings(exp):
     return exp.target.sampling or [Sampling(kind="all")]
 
 
+def realizations(exp):
+    """How many independent repeats of the simulated experiment to run (``noise.realizations``)."""
+    k = exp.noise.realizations
+    if k > 1 and exp.observations is not None:
+        raise ValueError("noise.realizations > 1 repeats a simulation: it does not apply to "
+                         "observations.file")
+    if k > 1 and exp.target.orbit is not None:
+        raise ValueError("noise.realizations > 1 is not supported for exoplanet experiments")
+    return k
+
+
 def _lon_lat_deg(v):
     return (np.degrees(np.arctan2(v[:, 1], v[:, 0])),
             np.degrees(np.arcsin(np.clip(v[:, 2], -1.0, 1.0))))
 
 
-@stage("transfer", "1", upstream=("ephemeris", "observability"),
-       sections=("grid", "target", "scene.brdf"), kinds=KIND)
+@stage("transfer", "2", upstream=("ephemeris", "observability"),
+       sections=("grid", "target", "scene.brdf", "noise.realizations"), kinds=KIND)
 def planet_transfer_stage(ctx, out):
     exp = ctx.exp
     eph, obs = ctx.inputs["ephemeris"], ctx.inputs["observability"]
     grid = exp.grid.build()
     plausible = np.flatnonzero(obs["mask"][:])
-    chosen = [select_times(len(plausible), s) for s in samplings(exp)]
+    n_real = realizations(exp)
+    # One entry per (sampling, realization), sampling-major: entry 0 is the first
+    # sampling's realization 0 (the single-realization experiment).
+    entries = [(i, j, s) for i, s in enumerate(samplings(exp)) for j in range(n_real)]
+    chosen = [select_times(len(plausible), s, j) for _, j, s in entries]
     union = np.unique(np.concatenate(chosen)) if chosen else np.array([], np.int64)
     idx = plausible[union]
     S._planet_transfer(ctx, out, eph, idx, grid)
@@ -223,6 +247,7 @@ def planet_transfer_stage(ctx, out):
     out["phase_angle_deg"] = alpha
     out["phase_factor"] = factor
     out["time_index"] = idx
+    out["plausible_index"] = union  # row -> position in the list of plausible times
     out["bin"] = obs["bin"][:][idx]
     coverage = np.zeros(grid.n_pix)
     for lo in range(0, A.shape[0], 4096):
@@ -231,25 +256,34 @@ def planet_transfer_stage(ctx, out):
     rows = [np.searchsorted(union, c) for c in chosen]
     out["sampling_rows"] = np.concatenate(rows) if rows else np.array([], np.int64)
     out["sampling_offsets"] = np.cumsum([0] + [len(r) for r in rows])
-    out.attrs["samplings"] = json.dumps([s.model_dump(mode="json") for s in samplings(exp)])
+    out.attrs["samplings"] = json.dumps([{**s.model_dump(mode="json"), "entry": i,
+                                          "realization": j} for i, j, s in entries])
+    out.attrs["realizations"] = n_real
     out.attrs["n_plausible"] = len(plausible)
     out.attrs["n_rows"] = len(idx)
     out.attrs["n_pixels_seen"] = int(np.sum(coverage > 0))
     out.attrs["phase_correction"] = exp.target.phase_correction or "none"
-    out.attrs["summary"] = (f"A {A.shape[0]} x {A.shape[1]} over {len(chosen)} sampling(s) of "
+    out.attrs["summary"] = (f"A {A.shape[0]} x {A.shape[1]} over {len(samplings(exp))} "
+                            f"sampling(s) x {n_real} realization(s) of "
                             f"{len(plausible)} plausible times; phase correction "
                             f"{exp.target.phase_correction or 'none'}")
 
 
 def sampling_rows(tr):
-    """Row indices of ``A`` per sampling entry, from a planet transfer file."""
+    """Row indices of ``A`` per entry (sampling x realization), from a planet transfer file."""
     rows, off = tr["sampling_rows"][:], tr["sampling_offsets"][:]
     return [rows[a:b] for a, b in zip(off[:-1], off[1:], strict=True)]
 
 
 # --- observe -----------------------------------------------------------------------------
 
-@stage("observe", "1", upstream=("ephemeris", "transfer", "scene"),
+def entry_realizations(tr):
+    """The realization of each transfer entry (0 for every entry of older files)."""
+    return np.array([s.get("realization", 0) for s in json.loads(tr.attrs["samplings"])],
+                    np.int64)
+
+
+@stage("observe", "2", upstream=("ephemeris", "transfer", "scene"),
        sections=("noise", "observations"), kinds=KIND)
 def planet_observe_stage(ctx, out):
     exp = ctx.exp
@@ -262,17 +296,29 @@ def planet_observe_stage(ctx, out):
     if exp.observations is None:
         levels = exp.noise.levels
         rows = sampling_rows(tr)
-        z = np.stack([np.random.default_rng([exp.noise.seed, k]).standard_normal(y_clean.shape)
-                      for k in range(len(levels))]) if n_rows else np.zeros((len(levels),
-                                                                            n_bands, 0))
+        n_real = int(tr.attrs.get("realizations", 1))
+        shape = (n_bands, int(tr.attrs["n_plausible"]))
+
+        def draws(j):
+            # Standard normal noise per (level, band, plausible time) of realization j: a
+            # time's noise does not depend on which other times the samplings chose.
+            return np.stack([np.random.default_rng([exp.noise.seed, k] + ([j] if j else []))
+                             .standard_normal(shape) for k in range(len(levels))])
+
         sigma = np.array([[S.noise_sigma(y_clean[:, r], p) if len(r) else np.zeros(n_bands)
                            for p in levels] for r in rows])
-        out["z_levels"] = z
-        out["sigma_runs"] = sigma  # (samplings, levels, bands)
+        out["z_levels"] = draws(0)
+        if n_real > 1:
+            out["z_realizations"] = np.stack([draws(j) for j in range(1, n_real)])
+        out["entry_realization"] = entry_realizations(tr)
+        out["plausible_index"] = tr["plausible_index"][:]
+        out["sigma_runs"] = sigma  # (entries, levels, bands)
         out.attrs["mode"] = "simulated"
         out.attrs["psnr_db"] = levels
-        out.attrs["summary"] = (f"{n_rows} times x {n_bands} band(s), {len(rows)} sampling(s) "
-                                f"at PSNR {', '.join(f'{v:g}' for v in levels)} dB")
+        out.attrs["realizations"] = n_real
+        out.attrs["summary"] = (f"{n_rows} times x {n_bands} band(s), {len(rows)} sampling "
+                                f"entries ({n_real} realization(s)) at PSNR "
+                                f"{', '.join(f'{v:g}' for v in levels)} dB")
         return
     # A photometry file: place each usable row on its row of A.
     row_of_time = {int(t): r for r, t in enumerate(tr["time_index"][:])}
@@ -317,10 +363,13 @@ def runs_of(tr, ob):
     """The runs ``[(sampling index, level index or None, description dict)]``."""
     specs = json.loads(tr.attrs["samplings"])
     levels = list(ob.attrs["psnr_db"]) if ob.attrs["mode"] == "simulated" else [None]
+    several = int(tr.attrs.get("realizations", 1)) > 1
     out = []
     for s, spec in enumerate(specs):
         for k, p in enumerate(levels):
             desc = {"sampling": spec["kind"], "n": spec.get("n"), "seed": spec.get("seed")}
+            if several:
+                desc["realization"] = int(spec["realization"])
             if p is not None:
                 desc["noise_psnr_db"] = float(p)
             out.append((s, k if p is not None else None, desc))
@@ -332,7 +381,9 @@ def run_data(ob, s, k, rows):
     if ob.attrs["mode"] == "simulated":
         y_clean = ob["y_clean"][:][:, rows]
         sigma = ob["sigma_runs"][s, k][:, None] * np.ones(len(rows))
-        return y_clean + sigma * ob["z_levels"][k][:, rows], sigma
+        j = int(ob["entry_realization"][s])
+        z = ob["z_levels"][k] if j == 0 else ob["z_realizations"][j - 1, k]
+        return y_clean + sigma * z[:, ob["plausible_index"][:][rows]], sigma
     return ob["y_obs"][:][:, rows], ob["sigma_obs"][:][:, rows]
 
 
@@ -461,9 +512,45 @@ def _contribution(A, rows, grid):
     return cov, seen / max(len(rows), 1)
 
 
+#: Metrics whose spread over realizations is reported.
+SPREAD_KEYS = ("psnr_db", "pearson_r", "ssim", "lon_profile_r")
+
+
+def combine_realizations(runs, results, n_real):
+    """One result per (sampling entry, noise level): the mean over its realizations.
+
+    ``runs`` from :func:`runs_of` (entries sampling-major, ``n_real`` realizations each),
+    ``results`` one metrics dict per run.  Returns ``(first, combined)``: the indices of
+    the realization-0 runs and, per entry and level, the mean of the metrics over the
+    realizations (:func:`moonshine.metrics.summarize_realizations`) with ``realizations``,
+    ``spread`` and ``per_realization``; with one realization, ``results`` unchanged.
+    """
+    from .metrics import summarize_realizations
+
+    if n_real <= 1:
+        return list(range(len(runs))), list(results)
+    groups = {}
+    for r, (s, k, _) in enumerate(runs):
+        groups.setdefault((s // n_real, k), []).append(r)
+    first, combined = [], []
+    for idx in groups.values():
+        per = [results[r] for r in idx]
+        mean, spread = summarize_realizations(per, SPREAD_KEYS)
+        mean.pop("realization", None)
+        keep = ("realization",) + SPREAD_KEYS + ("n_observations", "strength")
+        combined.append({**mean, "realizations": len(per), "spread": spread,
+                         "per_realization": [{q: p[q] for q in keep if q in p} for p in per]})
+        first.append(idx[0])
+    return first, combined
+
+
 def _tables(folder, runs):
-    cols = ["sampling", "n", "noise_psnr_db", "n_observations", "psnr_db", "pearson_r", "ssim",
-            "lon_profile_r"]
+    # The spread over realizations as flat columns (``psnr_db_std``, ...).
+    runs = [{**r, **{f"{key}_std": sp["std"] for key, sp in r.get("spread", {}).items()}}
+            for r in runs]
+    cols = ["sampling", "n", "noise_psnr_db", "n_observations", "realizations", "psnr_db",
+            "psnr_db_std", "pearson_r", "pearson_r_std", "ssim", "lon_profile_r",
+            "lon_profile_r_std"]
     cols = [c for c in cols if any(c in r for r in runs)]
     fmt = lambda v: "" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))  # noqa: E731
     csv_lines = [",".join(cols)] + [",".join(fmt(r.get(c)) for c in cols) for r in runs]
@@ -473,7 +560,7 @@ def _tables(folder, runs):
     (folder / "runs.md").write_text("\n".join(md) + "\n")
 
 
-@stage("report", "1", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
+@stage("report", "2", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
                                  "reconstruct"), sections=("output",), kinds=KIND)
 def planet_report_stage(ctx, out):
     import time
@@ -519,7 +606,9 @@ def planet_report_stage(ctx, out):
             res["strength"] = per_band[bands[0]]["strength"]
         results.append(res)
         cover.append((cov, frac, seen, rows))
-    first = results[0]
+    n_real = int(tr.attrs.get("realizations", 1))
+    shown, combined = combine_realizations(runs, results, n_real)
+    first = combined[0]
     seconds = {name: float(ctx.inputs[name].attrs.get("seconds", 0.0))
                for name in ctx.inputs.paths}
     metrics = {k: first[k] for k in ("psnr_db", "pearson_r", "ssim", "lon_profile_r", "regions",
@@ -541,14 +630,22 @@ def planet_report_stage(ctx, out):
                                      int(ob.attrs["n_rows_rejected_by_observability"]),
                                  "n_per_band": json.loads(ob.attrs["n_per_band"]),
                                  "effective_psnr_db": json.loads(ob.attrs["effective_psnr_db"])}
-    if len(results) > 1:
-        metrics["runs"] = results
+    if n_real > 1:
+        metrics["realizations"] = n_real
+        metrics["spread"] = first["spread"]
+        metrics["realization_rule"] = (
+            "repeat j >= 1 draws the noise of level k from default_rng([noise.seed, k, j]) and "
+            "each random subset from default_rng([sampling.seed, j]); metrics are means over "
+            "the repeats, spread: sample std, standard error of the mean, extremes")
+    if len(combined) > 1:
+        metrics["runs"] = combined
 
     def build(tmp):
-        _tables(tmp, results)
+        _tables(tmp, combined)
         if exp.output.figures:
-            _figures(tmp / "figures", exp, grid, eph, tr, ob, x_true, x_hat_r, x_std_r, runs,
-                     results, cover)
+            _figures(tmp / "figures", exp, grid, eph, tr, ob, x_true, x_hat_r[shown],
+                     x_std_r[shown], [runs[i] for i in shown], combined,
+                     [cover[i] for i in shown], single=[results[i] for i in shown])
         with h5py.File(tmp / "reconstruction.h5", "w") as f:
             for name, data in (("x_hat", x_hat_r[0]), ("x_std", x_std_r[0]), ("x_true", x_true),
                                ("coverage", cover[0][0]), ("x_hat_runs", x_hat_r),
@@ -569,11 +666,20 @@ def planet_report_stage(ctx, out):
 
 # --- figures -----------------------------------------------------------------------------
 
-def _figures(folder, exp, grid, eph, tr, ob, x_true, x_hat_r, x_std_r, runs, results, cover):
+def _spread_text(res, key, band=None):
+    sp = res.get("spread", {}).get(key) if band is None or "bands" not in res else None
+    return f" +- {sp['std']:.2f}" if sp else ""
+
+
+def _figures(folder, exp, grid, eph, tr, ob, x_true, x_hat_r, x_std_r, runs, results, cover,
+             single=None):
+    """Figures of the runs: ``results`` label the row of maps (means over realizations,
+    with their spread); the maps and the per-run panels are realization 0's (``single``)."""
     import matplotlib.pyplot as plt
 
     from . import plots
 
+    single = results if single is None else single
     bands = list(exp.scene.bands)
     main = bands.index("V") if "V" in bands else 0
     band = bands[main]
@@ -586,8 +692,12 @@ def _figures(folder, exp, grid, eph, tr, ob, x_true, x_hat_r, x_std_r, runs, res
     plots.map_panel(axes[0, 0], grid, x_true[main], f"truth ({band})", vmin=0, vmax=vmax)
     for ax, r, lab in zip(axes[0, 1:], range(len(runs)), labels, strict=True):
         m = results[r]["bands"][band] if "bands" in results[r] else results[r]
-        plots.map_panel(ax, grid, x_hat_r[r, main], f"{lab}\nPSNR {m['psnr_db']:.1f} dB, "
-                        f"r {m['pearson_r']:.2f}, SSIM {m['ssim']:.2f}", vmin=0, vmax=vmax)
+        k = results[r].get("realizations", 1)
+        plots.map_panel(ax, grid, x_hat_r[r, main], f"{lab}\nPSNR {m['psnr_db']:.1f}"
+                        f"{_spread_text(results[r], 'psnr_db', band)} dB, r {m['pearson_r']:.2f}"
+                        f"{_spread_text(results[r], 'pearson_r', band)}"
+                        + (f" (mean of {k})" if k > 1 else f", SSIM {m['ssim']:.2f}"),
+                        vmin=0, vmax=vmax)
     plots._save(fig, folder / "runs.png")
     # Longitude profiles (latitudes -30..30) of the truth and each run.
     fig, ax = plt.subplots(figsize=(8, 3.4), constrained_layout=True)
@@ -605,7 +715,7 @@ def _figures(folder, exp, grid, eph, tr, ob, x_true, x_hat_r, x_std_r, runs, res
     # Per-run full panels for the main band.
     for r, (_, _, d) in enumerate(runs):
         cov, _, seen, _ = cover[r]
-        m = results[r]["bands"][band] if "bands" in results[r] else results[r]
+        m = single[r]["bands"][band] if "bands" in single[r] else single[r]
         plots.maps_figure(folder / f"maps_{_slug(d)}.png", grid, x_true[main], x_hat_r[r, main],
                           x_std_r[r, main], cov, m, band, seen)
     # Fig. 7(a, b): where the light comes from, for the first run.
@@ -625,8 +735,8 @@ def _figures(folder, exp, grid, eph, tr, ob, x_true, x_hat_r, x_std_r, runs, res
     axes[2].set_xlabel("share of the light (%)", fontsize=8)
     axes[2].set_ylabel("latitude (deg)", fontsize=8)
     axes[2].set_ylim(-90, 90)
-    axes[2].set_title(f"{results[0]['light_fraction_lat_30'] * 100:.0f}% from |lat| <= 30; "
-                      f"southernmost seen {results[0]['southernmost_latitude_seen_deg']:.0f} deg",
+    axes[2].set_title(f"{single[0]['light_fraction_lat_30'] * 100:.0f}% from |lat| <= 30; "
+                      f"southernmost seen {single[0]['southernmost_latitude_seen_deg']:.0f} deg",
                       fontsize=9)
     plots._save(fig, folder / "contribution.png")
     # Sub-observer points of the first run's observations over the truth.
@@ -646,7 +756,7 @@ def _figures(folder, exp, grid, eph, tr, ob, x_true, x_hat_r, x_std_r, runs, res
         plots.light_curve_figure(folder / "light_curve.png", utc, y[main][ok], y_pred,
                                  sig[main][ok], unit="W m$^{-2}$")
     if len(bands) > 1:
-        _band_figures(folder, grid, bands, x_true, x_hat_r[0], results[0])
+        _band_figures(folder, grid, bands, x_true, x_hat_r[0], single[0])
 
 
 def _band_figures(folder, grid, bands, x_true, x_hat, res):

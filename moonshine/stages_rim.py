@@ -1,9 +1,14 @@
 """Stages of the ``rim`` kind: single-shot rim reflectance imaging (paper Sec. 3.1, Fig. 3).
 
 ``transfer`` builds one row per sample point on the dark limb at the (single) observable
-instant (:mod:`moonshine.transport.rim`); ``report`` runs the generic report and adds
-the Fig. 3 panel.  :func:`rim_panel` draws the two-resolution panel (Fig. 3d-i) from
-finished results folders::
+instant (:mod:`moonshine.transport.rim`); ``observe`` and ``reconstruct`` are the generic
+stages plus, with ``noise.realizations`` > 1, independent noise draws of every level and
+their reconstructions; ``report`` runs the generic report, replaces each run's metrics by
+their mean over the realizations (with the spread and the per-realization values) and
+adds the Fig. 3 panel.  One noisy photo is one draw of a random variable: at 40 dB its
+quality scatters by a few tenths of a dB from draw to draw, so the comparisons of Fig. 3
+(resolutions, noise levels) are made on the means.  :func:`rim_panel` draws the
+two-resolution panel (Fig. 3d-i) from finished results folders::
 
     python -m moonshine.stages_rim results/earth-rim-0.4 results/earth-rim-0.07 fig3_di.png
 """
@@ -17,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import stages as S
 from .pipeline import stage
 from .stages import _create_A, publish, report_stage, score
 
@@ -100,13 +106,106 @@ def rim_transfer_stage(ctx, out):
                             "seen")
 
 
+# --- observe, reconstruct: independent realizations --------------------------------
+
+#: Metrics whose spread over realizations is reported.
+SPREAD_KEYS = ("psnr_db", "pearson_r", "ssim")
+
+
+@stage("observe", "2", upstream=("transfer", "scene"), sections=("noise",), kinds=("rim",))
+def rim_observe_stage(ctx, out):
+    """The generic observations (realization 0) and, for ``j = 1 .. realizations - 1``,
+    ``y_realizations[j - 1]`` drawn at every level ``k`` from ``default_rng([seed, k, j])``."""
+    S.observe_stage(ctx, out)
+    exp = ctx.exp
+    n_real = exp.noise.realizations
+    out.attrs["realizations"] = n_real
+    if n_real == 1:
+        return
+    if "y_mean_levels" in out:
+        raise ValueError("noise.realizations > 1 does not apply to a scene with clouds")
+    y_clean, sigma = out["y_clean"][:], out["sigma_levels"][:]
+    out["y_realizations"] = np.stack([
+        np.stack([y_clean + np.random.default_rng([exp.noise.seed, k, j]).standard_normal(
+            y_clean.shape) * sigma[k][:, None] for k in range(len(sigma))])
+        for j in range(1, n_real)])  # (realizations - 1, levels, bands, observations)
+    out.attrs["summary"] = out.attrs["summary"] + f", {n_real} realizations"
+
+
+@stage("reconstruct", "2", upstream=("transfer", "scene", "observe"),
+       sections=("reconstruction", "grid"), kinds=("rim",))
+def rim_reconstruct_stage(ctx, out):
+    """The generic reconstruction, then one per level of every further realization
+    (``x_hat_realizations``, realizations - 1 x levels x bands x pixels), one pass over A."""
+    S.reconstruct_stage(ctx, out)
+    ob = ctx.inputs["observe"]
+    if "y_realizations" not in ob:
+        return
+    exp = ctx.exp
+    if exp.reconstruction.marginalize is not None:
+        raise ValueError("noise.realizations > 1 does not apply to marginalized reconstructions")
+    y_r = ob["y_realizations"][:]
+    n_more, n_levels = y_r.shape[:2]
+    sigma = np.tile(ob["sigma_levels"][:], (n_more, 1))
+    bar = ctx.progress("realizations", n_more * n_levels, unit="solves")
+    x_hat, _, diags = S._solve_levels(ctx.inputs["transfer"]["A"],
+                                      y_r.reshape((n_more * n_levels,) + y_r.shape[2:]), sigma,
+                                      exp.grid.build(), exp.reconstruction, bar, ctx.executor)
+    bar.close()
+    out["x_hat_realizations"] = x_hat.reshape((n_more, n_levels) + x_hat.shape[1:])
+    out.attrs["realization_strengths"] = json.dumps(S._json_safe(
+        [[d["strength"] for d in diags[j * n_levels:(j + 1) * n_levels]]
+         for j in range(n_more)]))
+
+
+def _combine_realizations(ctx, metrics):
+    """Each run's metrics become their mean over the realizations (in place)."""
+    from .metrics import summarize_realizations
+
+    rc = ctx.inputs["reconstruct"]
+    if "x_hat_realizations" not in rc:
+        return
+    exp = ctx.exp
+    grid = exp.grid.build()
+    x_true = ctx.inputs["scene"]["x_true"][:]
+    coverage = ctx.inputs["transfer"]["coverage"][:]
+    x_r = rc["x_hat_realizations"][:]
+    strengths = json.loads(rc.attrs["realization_strengths"])
+    levels = exp.noise.levels
+    runs = metrics.get("runs") or [{**{k: metrics[k] for k in ("psnr_db", "pearson_r", "ssim",
+                                                                "regions", "hemispheres",
+                                                                "all_pixels", "strength")},
+                                    "noise_psnr_db": levels[0]}]
+    combined = []
+    for k, run in enumerate(runs):
+        per = [run] + [{"noise_psnr_db": run["noise_psnr_db"],
+                        **score(x_r[j, k], x_true, grid, coverage)[0],
+                        "strength": strengths[j][k]} for j in range(len(x_r))]
+        mean, spread = summarize_realizations(per, SPREAD_KEYS)
+        combined.append({**mean, "realizations": len(per), "spread": spread,
+                         "per_realization": [{"realization": j, **{q: p[q] for q in
+                                                                   SPREAD_KEYS + ("strength",)}}
+                                             for j, p in enumerate(per)]})
+    for key in ("psnr_db", "pearson_r", "ssim", "regions", "hemispheres", "all_pixels",
+                "strength"):
+        metrics[key] = combined[0][key]
+    metrics["realizations"] = len(x_r) + 1
+    metrics["spread"] = combined[0]["spread"]
+    metrics["realization_rule"] = ("repeat j >= 1 draws the noise of level k from "
+                                   "default_rng([noise.seed, k, j]); metrics are means over the "
+                                   "repeats, spread: sample std, standard error of the mean, "
+                                   "extremes; maps and figures are of repeat 0")
+    if "runs" in metrics:
+        metrics["runs"] = combined
+
+
 # --- report -------------------------------------------------------------------------
 
 #: Generic figures that assume a time series; a single shot has none.
 _TIME_SERIES_FIGURES = ("light_curve.png", "visible_regions.png")
 
 
-@stage("report", "1", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
+@stage("report", "2", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
                                  "reconstruct"), sections=("output",), kinds=("rim",))
 def rim_report_stage(ctx, out):
     """The generic report (metrics, maps, reconstruction.h5) plus the Fig. 3 panels."""
@@ -124,6 +223,7 @@ def rim_report_stage(ctx, out):
                 item.rename(tmp / item.name)
         metrics = json.loads((staging / "metrics.json").read_text())
         shutil.rmtree(staging)
+        _combine_realizations(ctx, metrics)
         tr = ctx.inputs["transfer"]
         metrics["rim"] = {**ctx.exp.target.sample_points.model_dump(),
                           "n_rows": int(tr.attrs["n_rows"]),
@@ -161,8 +261,11 @@ def _map_axes(ax, grid, img, title):
 
 
 def _run_title(run, prefix=""):
-    return (f"{prefix}{run['noise_psnr_db']:g} dB noise: PSNR {run['psnr_db']:.1f} dB, "
-            f"r = {run['pearson_r']:.3f}")
+    sp, k = run.get("spread", {}), run.get("realizations", 1)
+    pm = {q: f" +- {sp[q]['std']:.2f}" if q in sp else "" for q in ("psnr_db", "pearson_r")}
+    return (f"{prefix}{run['noise_psnr_db']:g} dB noise: PSNR {run['psnr_db']:.1f}"
+            f"{pm['psnr_db']} dB, r = {run['pearson_r']:.3f}{pm['pearson_r']}"
+            + (f"\n(mean of {k}; map of realization 0)" if k > 1 else ""))
 
 
 def disk_panel(ax, eph, tr, t, zoom=True):

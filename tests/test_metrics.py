@@ -108,3 +108,28 @@ def test_map_and_hemisphere_metrics():
     # Multi-band: PSNR pools all bands' masked pixels.
     two = map_metrics(np.stack([truth + 0.1, truth - 0.1]), np.stack([truth, truth]), grid)
     assert np.isclose(two["psnr_db"], 20.0)
+
+
+def test_summarize_realizations_means_and_spread():
+    """Means of nested numbers and equal-length lists; std with ddof=1 and its standard error
+    (hand-computed for 1, 2, 6: mean 3, std sqrt(7), sem sqrt(7/3)); other values from the
+    first realization; shared integer counts stay integers."""
+    import math
+
+    import pytest
+
+    from moonshine.metrics import summarize_realizations
+
+    per = [{"psnr_db": v, "n": 10, "regions": {"a": {"r": 2 * v}}, "strength": [v, 1.0],
+            "label": f"x{v}"} for v in (1.0, 2.0, 6.0)]
+    mean, spread = summarize_realizations(per, ("psnr_db", "missing"))
+    assert mean == {"psnr_db": 3.0, "n": 10, "regions": {"a": {"r": 6.0}},
+                    "strength": [3.0, 1.0], "label": "x1.0"}
+    assert isinstance(mean["n"], int)
+    assert set(spread) == {"psnr_db"}
+    assert spread["psnr_db"]["std"] == pytest.approx(math.sqrt(7.0))
+    assert spread["psnr_db"]["sem"] == pytest.approx(math.sqrt(7.0 / 3.0))
+    assert (spread["psnr_db"]["min"], spread["psnr_db"]["max"], spread["psnr_db"]["n"]) == (
+        1.0, 6.0, 3)
+    single, sp1 = summarize_realizations(per[:1])
+    assert single["psnr_db"] == 1.0 and sp1["psnr_db"]["std"] == 0.0

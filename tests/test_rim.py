@@ -285,3 +285,36 @@ def test_small_rim_experiment_end_to_end(tmp_path):
         dirs.append(out)
     path = rim_panel(dirs, tmp_path / "panel.png")
     assert path.stat().st_size > 10_000
+
+
+def test_realizations_average_independent_noise_draws(tmp_path):
+    """noise.realizations: 3 noisy photos of one geometry.  Each noise level reports the mean
+    of its three reconstructions' scores (recomputed here) and their spread; repeat 0 is the
+    single-realization experiment."""
+    from moonshine.config import Experiment
+    from moonshine.pipeline import run
+
+    def experiment(name, noise):
+        return Experiment.model_validate({
+            "name": name, "kind": "rim", "observer": {"site": "boston"},
+            "time": {"at": "2010-08-03T06:00:00Z"},
+            "grid": {"kind": "latlon", "n_lon": 24, "n_lat": 12},
+            "target": {"sample_points": {"lines": 5, "points": 8, "resolution_arcsec": 0.07,
+                                         "subsamples": 2}},
+            "scene": {"bands": ["gray"]}, "noise": noise,
+            "output": {"dir": str(tmp_path / name), "figures": False}})
+
+    for name, noise in (("one", {"psnr_db": [40, 80]}),
+                        ("three", {"psnr_db": [40, 80], "realizations": 3})):
+        run(experiment(name, noise), tmp_path / "cache", progress=lambda *a, **k: _Bar())
+    m1 = json.loads((tmp_path / "one" / "metrics.json").read_text())
+    m3 = json.loads((tmp_path / "three" / "metrics.json").read_text())
+    assert "realizations" not in m1 and m3["realizations"] == 3
+    for r1, r3 in zip(m1["runs"], m3["runs"], strict=True):
+        assert r3["noise_psnr_db"] == r1["noise_psnr_db"] and r3["realizations"] == 3
+        values = np.array([p["psnr_db"] for p in r3["per_realization"]])
+        assert values[0] == pytest.approx(r1["psnr_db"], abs=1e-12)
+        assert r3["psnr_db"] == pytest.approx(values.mean(), abs=1e-12)
+        assert r3["spread"]["psnr_db"]["std"] == pytest.approx(values.std(ddof=1), abs=1e-12)
+        assert len(set(np.round(values, 9))) == 3
+    assert m3["psnr_db"] == m3["runs"][0]["psnr_db"]
