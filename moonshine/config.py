@@ -451,9 +451,10 @@ class Reconstruction(Strict):
     prior: Literal["gaussian", "sparse"] = "sparse"
     exponent: float = Field(0.8, gt=0, le=2)
     strength: Any = "auto"
-    # What `auto` means for the sparse prior: matched to the evidence-optimal Gaussian
-    # strength (robust), or the discrepancy principle chi2 = n_obs.
-    sparse_auto: Literal["matched", "discrepancy"] = "matched"
+    # What `auto` means for the sparse prior: the evidence-optimal Gaussian prior's
+    # variance per difference, matched to its restoring force at its solution, or the
+    # discrepancy principle chi2 = n_obs.
+    sparse_auto: Literal["variance", "matched", "discrepancy"] = "matched"
     # Above this, the normal matrix (8 n_pix^2 bytes) is not formed: CG on a streamed A.
     memory_budget_gb: float = Field(4.0, gt=0, le=4096)
     max_iter: int = Field(30, ge=1, le=1000)

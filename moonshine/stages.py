@@ -324,10 +324,12 @@ def solve(ne, grid, rec):
                 converged=sm.converged.tolist(), objective=[list(map(float, j))
                                                             for j in sm.objective])
     if rec.strength == "auto":
-        diag["strength_method"] = (
-            "sparse strength matched to the evidence-optimal Gaussian strength at the "
-            "Gaussian solution" if rec.sparse_auto == "matched" else
-            "discrepancy principle (chi2 = n_obs), per band")
+        diag["strength_method"] = {
+            "matched": "sparse strength matched to the evidence-optimal Gaussian strength "
+                       "at the Gaussian solution",
+            "variance": "sparse prior with the evidence-optimal Gaussian prior's variance "
+                        "per difference",
+            "discrepancy": "discrepancy principle (chi2 = n_obs), per band"}[rec.sparse_auto]
     return sm.x, g.std, diag
 
 

@@ -153,3 +153,22 @@ def test_multiband_equals_per_band(strength):
     for b in range(2):
         single = sparse_map(accumulate(row_chunks(A), Y[b], sig[b]), D, w, strength, **kw)
         np.testing.assert_allclose(joint.x[b], single.x[0], rtol=1e-8, atol=1e-10)
+
+
+def test_variance_matched_strength_gives_the_gaussian_variance():
+    """The sparse prior exp(-beta w |z|^p / sigma^2) at the 'variance' strength has, by
+    numerical integration, the Gaussian prior's variance sigma^2 / (alpha w) per
+    difference; at p = 2 the strength is alpha / 2 (the same prior)."""
+    from scipy.integrate import quad
+
+    from moonshine.inference.sparse import variance_matched_strength
+
+    alpha, sigma, w = 3.7, 0.02, 1.3
+    assert variance_matched_strength(np.full(5, w), alpha, sigma, 2.0) == pytest.approx(
+        alpha / 2, rel=1e-12)
+    for p in (0.8, 1.0, 1.5):
+        beta = variance_matched_strength(np.full(5, w), alpha, sigma, p)
+        dens = lambda z: np.exp(-beta * w * abs(z) ** p / sigma**2)  # noqa: E731
+        norm = 2 * quad(dens, 0, np.inf)[0]
+        var = 2 * quad(lambda z: z * z * dens(z), 0, np.inf)[0] / norm
+        assert var == pytest.approx(sigma**2 / (alpha * w), rel=1e-6)

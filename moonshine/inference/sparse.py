@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg as sl
 from scipy.optimize import brentq
+from scipy.special import gammaln
 
 from .gaussian import (
     DEFAULT_RIDGE,
@@ -100,6 +101,29 @@ def matched_strength(D, w, x_gauss, alpha, p=DEFAULT_EXPONENT, eps=0.0):
     """
     z = D @ np.asarray(x_gauss, float)
     return alpha * np.sum(w * z * z) / (2.0 * np.sum(w * irls_weights(z, p, eps) * z * z))
+
+
+def variance_matched_strength(w, alpha, sigma, p=DEFAULT_EXPONENT):
+    """Absolute ``beta`` whose sparse prior gives a difference the Gaussian prior's variance.
+
+    Per edge the Gaussian prior ``exp(-alpha w z^2 / (2 sigma^2))`` has variance
+    ``sigma^2 / (alpha w)``; the sparse one ``exp(-beta w |z|^p / sigma^2)`` is a
+    generalized normal with variance ``(sigma^2 / (beta w))^(2/p) Gamma(3/p) / Gamma(1/p)``
+    (Nadarajah 2005, J. Appl. Stat. 32, 685).  Equating them edge by edge needs a
+    ``beta`` per edge for ``p != 2``; the geometric mean over edges is used::
+
+        log beta = log sigma^2 + p/2 [log(alpha / sigma^2) + lnG(3/p) - lnG(1/p)]
+                   + (p/2 - 1) mean(log w)
+
+    (``beta = alpha / 2`` for ``p = 2``).  Unlike :func:`matched_strength` it does not
+    depend on the Gaussian solution, whose differences are far smoother than the
+    sparse prior's typical ones.
+    """
+    w = np.asarray(w, float)
+    log_w = np.log(w[w > 0]).mean()
+    log_s2 = 2.0 * np.log(sigma)
+    return float(np.exp(log_s2 + 0.5 * p * (np.log(alpha) - log_s2 + gammaln(3.0 / p)
+                                            - gammaln(1.0 / p)) + (0.5 * p - 1.0) * log_w))
 
 
 class _BandIRLS:
@@ -195,9 +219,10 @@ def sparse_map(ne, D, w, strength="auto", *, p=DEFAULT_EXPONENT, eps=None,
     ``ne``: :class:`.gaussian.NormalEquations`; ``(D, w)``: grid differences;
     ``strength``: ``'auto'`` or a dimensionless number (``beta = strength *
     trace(AtA) / trace(Q)``); ``auto_rule`` picks what ``'auto'`` means:
-    ``'discrepancy'`` (chi2 = n_obs, per band) or ``'matched'`` (the strength matched
-    to the evidence-optimal Gaussian prior at its solution, :func:`matched_strength`;
-    robust where chi2 hardly moves with the strength); ``eps``: absolute
+    ``'discrepancy'`` (chi2 = n_obs, per band), ``'matched'`` (the strength matched
+    to the evidence-optimal Gaussian prior at its solution, :func:`matched_strength`)
+    or ``'variance'`` (the same variance per difference as that Gaussian prior,
+    :func:`variance_matched_strength`); ``eps``: absolute
     smoothing (map units) or None for ``eps_rel * ptp(warm start)`` per band;
     ``gaussian``: a precomputed :class:`GaussianPosterior` used as warm start
     (else computed with ``gaussian_strength``); ``tol``: stop when the objective
@@ -218,14 +243,17 @@ def sparse_map(ne, D, w, strength="auto", *, p=DEFAULT_EXPONENT, eps=None,
     auto = isinstance(strength, str)
     if auto and strength != "auto":
         raise ValueError(f"strength must be 'auto' or a number, got {strength!r}")
-    if auto_rule not in ("discrepancy", "matched"):
-        raise ValueError(f"auto_rule must be 'discrepancy' or 'matched', got {auto_rule!r}")
+    if auto_rule not in ("discrepancy", "matched", "variance"):
+        raise ValueError("auto_rule must be 'discrepancy', 'matched' or 'variance', got "
+                         f"{auto_rule!r}")
     out = {k: [] for k in ("x", "beta", "J", "k", "conv", "search")}
     for b in range(ne.n_bands):
         irls = _BandIRLS(ne, b, D, w, p, eps[b], r, x0[b])
         start, history = x0[b], []
         if auto and auto_rule == "matched":
             beta = matched_strength(D, w, x0[b], gaussian.alpha, p, eps[b])
+        elif auto and auto_rule == "variance":
+            beta = variance_matched_strength(w, gaussian.alpha, ne.sigma[b], p)
         elif auto:
             beta = matched_strength(D, w, x0[b], gaussian.alpha, p, eps[b])
             found, history, start = discrepancy_beta(irls, x0[b], beta, ne.n_obs,
