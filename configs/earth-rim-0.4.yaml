@@ -27,4 +27,8 @@ reconstruction:
   prior: sparse
   exponent: 0.8
   strength: auto
+  # `auto` gives the sparse prior the evidence-optimal Gaussian prior's variance per
+  # pixel difference: the default `matched` rule leaves it 40-180x wider, close to
+  # fitting the noise (see the README).
+  sparse_auto: variance
 output: {figures: true, fits: false}
