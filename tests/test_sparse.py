@@ -168,7 +168,9 @@ def test_variance_matched_strength_gives_the_gaussian_variance():
         alpha / 2, rel=1e-12)
     for p in (0.8, 1.0, 1.5):
         beta = variance_matched_strength(np.full(5, w), alpha, sigma, p)
-        dens = lambda z: np.exp(-beta * w * abs(z) ** p / sigma**2)  # noqa: E731
+        def dens(z, beta=beta, p=p):
+            return np.exp(-beta * w * abs(z) ** p / sigma**2)
+
         norm = 2 * quad(dens, 0, np.inf)[0]
-        var = 2 * quad(lambda z: z * z * dens(z), 0, np.inf)[0] / norm
+        var = 2 * quad(lambda z, d=dens: z * z * d(z), 0, np.inf)[0] / norm
         assert var == pytest.approx(sigma**2 / (alpha * w), rel=1e-6)
