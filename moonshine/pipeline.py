@@ -83,6 +83,15 @@ def stage(name, version, upstream=(), sections=(), kinds=None):
     return register
 
 
+def extends(name, version):
+    """Version of a kind's stage that runs the generic stage ``name`` and adds to it.
+
+    ``"<generic version>.<version>"``: a change to the generic stage changes the key of
+    every stage built on it, so no cache made before the change is reused.
+    """
+    return f"{STAGES[(None, name)].version}.{version}"
+
+
 def get_stage(kind, name):
     """The stage ``name`` as run by experiments of ``kind`` (None if not built)."""
     return STAGES.get((kind, name)) or STAGES.get((None, name))

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from . import stages as S
-from .pipeline import stage
+from .pipeline import extends, stage
 from .stages import _create_A, publish, report_stage, score
 
 #: Sampling rule, recorded with the transfer stage (see moonshine.transport.rim).
@@ -112,7 +112,8 @@ def rim_transfer_stage(ctx, out):
 SPREAD_KEYS = ("psnr_db", "pearson_r", "ssim")
 
 
-@stage("observe", "2", upstream=("transfer", "scene"), sections=("noise",), kinds=("rim",))
+@stage("observe", extends("observe", "2"), upstream=("transfer", "scene"), sections=("noise",),
+       kinds=("rim",))
 def rim_observe_stage(ctx, out):
     """The generic observations (realization 0) and, for ``j = 1 .. realizations - 1``,
     ``y_realizations[j - 1]`` drawn at every level ``k`` from ``default_rng([seed, k, j])``."""
@@ -132,7 +133,7 @@ def rim_observe_stage(ctx, out):
     out.attrs["summary"] = out.attrs["summary"] + f", {n_real} realizations"
 
 
-@stage("reconstruct", "2", upstream=("transfer", "scene", "observe"),
+@stage("reconstruct", extends("reconstruct", "2"), upstream=("transfer", "scene", "observe"),
        sections=("reconstruction", "grid"), kinds=("rim",))
 def rim_reconstruct_stage(ctx, out):
     """The generic reconstruction, then one per level of every further realization
@@ -205,8 +206,9 @@ def _combine_realizations(ctx, metrics):
 _TIME_SERIES_FIGURES = ("light_curve.png", "visible_regions.png")
 
 
-@stage("report", "2", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
-                                 "reconstruct"), sections=("output",), kinds=("rim",))
+@stage("report", extends("report", "2"), upstream=("ephemeris", "observability", "transfer",
+                                                   "scene", "observe", "reconstruct"),
+       sections=("output",), kinds=("rim",))
 def rim_report_stage(ctx, out):
     """The generic report (metrics, maps, reconstruction.h5) plus the Fig. 3 panels."""
     t_start = time.perf_counter()

@@ -318,3 +318,17 @@ def test_realizations_average_independent_noise_draws(tmp_path):
         assert r3["spread"]["psnr_db"]["std"] == pytest.approx(values.std(ddof=1), abs=1e-12)
         assert len(set(np.round(values, 9))) == 3
     assert m3["psnr_db"] == m3["runs"][0]["psnr_db"]
+
+
+def test_rim_stages_built_on_generic_ones_carry_their_versions(monkeypatch):
+    """A new version of a generic stage changes the key of the rim stage that runs it."""
+    from moonshine import pipeline
+
+    pipeline.register_stages()
+    for name in ("observe", "reconstruct", "report"):
+        generic = pipeline.get_stage(None, name).version
+        rim = pipeline.get_stage("rim", name).version
+        assert rim.startswith(generic + ".") and rim != generic
+    monkeypatch.setitem(pipeline.STAGES, (None, "observe"),
+                        pipeline.Stage("observe", "99", (), (), None))
+    assert pipeline.extends("observe", "2") == "99.2"
