@@ -15,50 +15,18 @@ tests); it is timed on ``--baseline-times`` evenly spaced rows and scaled to all
 """
 
 import argparse
-import math
 import os
 import resource
 import time
 
 import numba
 import numpy as np
+from common import ROOT  # noqa: F401  (puts the repository on sys.path)
 
 from moonshine.brdf import hapke
 from moonshine.grids import LatLonGrid, coarsen
 from moonshine.transport import earthshine as es
-
-AU = es.AU_KM
-EPS = math.radians(23.44)
-
-
-def _ecl_to_eq(v):
-    x, y, z = v[..., 0], v[..., 1], v[..., 2]
-    return np.stack([x, y * math.cos(EPS) - z * math.sin(EPS),
-                     y * math.sin(EPS) + z * math.cos(EPS)], axis=-1)
-
-
-def synthetic(days, obs_lat_deg=42.36, obs_lon_deg=-71.06):
-    """Sun, Moon, observer (N, 3) km and Earth, Moon rotations (N, 3, 3), GCRS axes."""
-    d = np.asarray(days, float)
-    L = np.radians(280.46 + 0.9856474 * d)
-    sun = AU * _ecl_to_eq(np.stack([np.cos(L), np.sin(L), 0 * L], -1))
-    inc = math.radians(5.145)
-    u = np.radians(218.3 + 360.0 / 27.321661 * d)
-    moon = 384400.0 * _ecl_to_eq(np.stack([np.cos(u), np.sin(u) * math.cos(inc),
-                                           np.sin(u) * math.sin(inc)], -1))
-    pole = _ecl_to_eq(np.array([0.0, -math.sin(inc), math.cos(inc)]))
-    th = np.radians(280.46 + 360.9856 * d)
-    earth_rot = np.zeros((len(d), 3, 3))
-    earth_rot[:, 0, 0], earth_rot[:, 0, 1] = np.cos(th), -np.sin(th)
-    earth_rot[:, 1, 0], earth_rot[:, 1, 1], earth_rot[:, 2, 2] = np.sin(th), np.cos(th), 1.0
-    la, lo = math.radians(obs_lat_deg), math.radians(obs_lon_deg)
-    site = es.EARTH_RADIUS_KM * np.array([math.cos(la) * math.cos(lo),
-                                          math.cos(la) * math.sin(lo), math.sin(la)])
-    observer = earth_rot @ site
-    xb = -moon / np.linalg.norm(moon, axis=1, keepdims=True)
-    zb = np.broadcast_to(pole, xb.shape)
-    moon_rot = np.stack([xb, np.cross(zb, xb), zb], axis=-1)
-    return sun, moon, observer, earth_rot, moon_rot
+from tests.geometry import synthetic
 
 
 def observable_times(n_times):

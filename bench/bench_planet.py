@@ -14,25 +14,14 @@ import tracemalloc
 
 import numba
 import numpy as np
-from common import max_rss_mb
+from common import max_rss_mb  # also puts the repository on sys.path
 
 from moonshine.brdf import get_brdf
 from moonshine.grids import LatLonGrid
 from moonshine.transport.planet import AU_KM, planet_matrix
+from tests.geometry import random_geometry
 
 REQUIRED = 1.5e-4
-
-
-def geometry(n, seed=0):
-    """Random Sun directions; observers at phase angles spread uniformly over 0-180 deg."""
-    rng = np.random.default_rng(seed)
-    s = rng.normal(size=(n, 3))
-    s /= np.linalg.norm(s, axis=1, keepdims=True)
-    t = rng.normal(size=(n, 3))
-    t -= np.sum(t * s, axis=1)[:, None] * s
-    t /= np.linalg.norm(t, axis=1, keepdims=True)
-    a = np.radians(rng.uniform(0.0, 180.0, n))
-    return s, np.cos(a)[:, None] * s + np.sin(a)[:, None] * t, a
 
 
 def lambert_error(A, a):
@@ -78,7 +67,7 @@ def main():
     args = ap.parse_args()
 
     grid = LatLonGrid(75, 30)
-    s, o, a = geometry(args.times)
+    s, o, a = random_geometry(args.times)
     lam = get_brdf("lambert")
     print(f"{args.times} times x {grid.n_pix} pixels (LatLonGrid 75 x 30), "
           f"{os.cpu_count()} cpus, load average {os.getloadavg()[0]:.1f}")

@@ -5,6 +5,12 @@ import sys
 import time
 import tracemalloc
 from contextlib import contextmanager
+from pathlib import Path
+
+#: The repository, on sys.path so that the benches share the tests' synthetic geometries.
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
 
 
 @contextmanager

@@ -14,48 +14,9 @@ from moonshine.brdf import hapke
 from moonshine.grids import HealpixGrid, LatLonGrid, coarsen
 from moonshine.transport import earthshine as es
 
-AU = 149_597_870.7
-R_E, R_M = 6371.0, 1737.4
-EPS = math.radians(23.44)
+from .geometry import AU, R_E, synthetic
 
-
-def _ecl_to_eq(v):
-    x, y, z = v[..., 0], v[..., 1], v[..., 2]
-    return np.stack([x, y * math.cos(EPS) - z * math.sin(EPS),
-                     y * math.sin(EPS) + z * math.cos(EPS)], axis=-1)
-
-
-def _rot_z(theta):
-    c, s = np.cos(theta), np.sin(theta)
-    R = np.zeros(np.shape(theta) + (3, 3))
-    R[..., 0, 0], R[..., 0, 1], R[..., 1, 0], R[..., 1, 1], R[..., 2, 2] = c, -s, s, c, 1.0
-    return R
-
-
-def synthetic(days, obs_lat_deg=42.36, obs_lon_deg=-71.06):
-    """Sun, Moon, observer (N, 3) km and Earth, Moon rotations (N, 3, 3) at ``days``.
-
-    Mean elements (Meeus, Astronomical Algorithms, ch. 25 and 47, rounded): Sun mean
-    longitude 280.46 + 0.9856474 d; Moon on a circle of 384,400 km, inclination 5.145 deg,
-    sidereal period 27.321661 d; Earth rotation 360.9856 deg/day.  The Moon rotates
-    synchronously with body x toward the Earth and z along its orbit normal.
-    """
-    d = np.atleast_1d(np.asarray(days, float))
-    L = np.radians(280.46 + 0.9856474 * d)
-    sun = AU * _ecl_to_eq(np.stack([np.cos(L), np.sin(L), 0 * L], -1))
-    inc = math.radians(5.145)
-    u = np.radians(218.3 + 360.0 / 27.321661 * d)
-    moon = 384400.0 * _ecl_to_eq(np.stack([np.cos(u), np.sin(u) * math.cos(inc),
-                                           np.sin(u) * math.sin(inc)], -1))
-    pole = _ecl_to_eq(np.array([0.0, -math.sin(inc), math.cos(inc)]))
-    earth_rot = _rot_z(np.radians(280.46 + 360.9856 * d))
-    la, lo = math.radians(obs_lat_deg), math.radians(obs_lon_deg)
-    site = R_E * np.array([math.cos(la) * math.cos(lo), math.cos(la) * math.sin(lo), math.sin(la)])
-    observer = earth_rot @ site
-    xb = -moon / np.linalg.norm(moon, axis=1, keepdims=True)
-    zb = np.broadcast_to(pole, xb.shape)
-    moon_rot = np.stack([xb, np.cross(zb, xb), zb], axis=-1)
-    return sun, moon, observer, earth_rot, moon_rot
+R_M = 1737.4
 
 
 def elongation_deg(days):

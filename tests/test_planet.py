@@ -11,6 +11,8 @@ from moonshine.brdf import get_brdf
 from moonshine.grids import HealpixGrid, LatLonGrid
 from moonshine.transport.planet import AU_KM, SOLAR_FLUX_1AU, flux_scale, planet_matrix
 
+from .geometry import random_geometry
+
 LAMBERT = get_brdf("lambert")
 HAPKE = get_brdf("hapke")
 
@@ -28,17 +30,6 @@ def phase_sweep(a_rad, tilt=0.3, az=0.7):
     t /= np.linalg.norm(t)
     o = np.cos(a_rad)[:, None] * s + np.sin(a_rad)[:, None] * t
     return np.tile(s, (len(a_rad), 1)), o
-
-
-def random_geometry(n, seed=0, max_phase_deg=180.0):
-    rng = np.random.default_rng(seed)
-    s = rng.normal(size=(n, 3))
-    s /= np.linalg.norm(s, axis=1, keepdims=True)
-    t = rng.normal(size=(n, 3))
-    t -= np.sum(t * s, axis=1)[:, None] * s
-    t /= np.linalg.norm(t, axis=1, keepdims=True)
-    a = np.radians(rng.uniform(0, max_phase_deg, n))
-    return s, np.cos(a)[:, None] * s + np.sin(a)[:, None] * t, a
 
 
 def unit_matrix(s, o, grid, brdf=LAMBERT, **kw):
