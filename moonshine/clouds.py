@@ -235,6 +235,16 @@ def mean_cloud_map(x_surface, grid, mean_cover=MEAN_COVER, albedo=CLOUD_ALBEDO):
     return cloudy_map(x_surface, expected_cover(grid, mean_cover), albedo)
 
 
+def surface_from_mean_map(x_mean, grid, mean_cover=MEAN_COVER, albedo=CLOUD_ALBEDO):
+    """The surface albedo whose map under mean cloud cover is ``x_mean``, clipped to [0, 1].
+
+    The inverse of :func:`mean_cloud_map`: ``(x_mean - c a) / (1 - c)`` with ``c`` the
+    climatological cover :func:`expected_cover`.
+    """
+    c = expected_cover(grid, mean_cover)
+    return np.clip((np.asarray(x_mean, dtype=np.float64) - c * albedo) / (1.0 - c), 0.0, 1.0)
+
+
 @dataclass(frozen=True)
 class DeviationCovariance:
     """Covariance ``Sigma_t`` of per-night map deviations ``t_i = x_i - x_mean``.
@@ -291,7 +301,8 @@ def deviation_covariance(grid, x_surface, n_days=365, mean_cover=MEAN_COVER,
     """Estimate ``Sigma_t`` from an independent cloud realization (seed ``(seed, 1)``).
 
     Deviations ``t_i = cloudy_map(x_surface, c_i) - mean_cloud_map(x_surface)`` over
-    ``n_days`` days.  The exponential length is fitted (weighted least squares) to the
+    ``n_days`` days; they scale with the contrast ``albedo - x_surface``, so an inversion
+    passes a surface estimated from its data (``stages.pilot_surface``), not the truth.  The exponential length is fitted (weighted least squares) to the
     empirical correlations between pixel pairs (at most ``max_pixels`` pixels, a seeded
     random subset), binned in great-circle distance up to 3x the latent length.
     """

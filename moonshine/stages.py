@@ -351,6 +351,9 @@ def _solve_levels(A, y_levels, sigma_levels, grid, rec, bar, executor=None):
 def cloud_covariance(exp, grid, x_surface):
     """``Sigma_t`` per band for the marginalized solve: a low-rank factor or dense matrix.
 
+    ``x_surface`` ``(n_bands, n_pix)`` sets the deviations' contrast ``albedo - x_surface``:
+    an estimate from the data (:func:`pilot_surface`), never the scene's truth.
+
     ``sigma_t: from-clouds`` estimates it from an *independent* cloud realization (the
     scene's seed + 1), never from the clouds being inverted: the empirical factor
     ``F`` with ``Sigma_t = F F^T`` over a year of daily deviations.  A number gives
@@ -384,7 +387,7 @@ def cloud_row_variance(A, cov):
     return total / max(n, 1)
 
 
-def _solve_marginalized(tr, y_levels, sigma_levels, grid, rec, covs, bar):
+def _solve_marginalized(tr, y_levels, sigma_levels, grid, rec, covs, bar, pool):
     """Reconstructions with the nightly cloud deviations marginalized out (Eq. 3), per band."""
     from .inference.marginal import marginal_normal_equations
 
@@ -393,24 +396,70 @@ def _solve_marginalized(tr, y_levels, sigma_levels, grid, rec, covs, bar):
     x_hat = np.empty((n_levels, n_bands, grid.n_pix))
     x_std = np.empty_like(x_hat)
     diags = []
-    with ThreadPoolExecutor(2) as pool:
-        for k in range(n_levels):
-            d_k = {}
-            for b in range(n_bands):
-                ne = marginal_normal_equations(A, y_levels[k, b], bins, sigma_levels[k, b],
-                                               executor=pool, **covs[b])
-                xb, sb, d_k = solve(ne, grid, rec)
-                x_hat[k, b], x_std[k, b] = xb[0], sb[0]
-            diags.append(d_k)
-            bar.update()
+    for k in range(n_levels):
+        d_k = {}
+        for b in range(n_bands):
+            ne = marginal_normal_equations(A, y_levels[k, b], bins, sigma_levels[k, b],
+                                           executor=pool, **covs[k][b])
+            xb, sb, d_k = solve(ne, grid, rec)
+            x_hat[k, b], x_std[k, b] = xb[0], sb[0]
+        diags.append(d_k)
+        bar.update()
     return x_hat, x_std, diags
 
 
-@stage("reconstruct", "1", upstream=("transfer", "scene", "observe"),
+def uniform_level(A, y):
+    """Least-squares albedo of a uniform map, ``(s . y) / (s . s)`` with ``s = A 1``."""
+    s = np.concatenate([np.asarray(A[lo:lo + 4096]).sum(axis=1)
+                        for lo in range(0, A.shape[0], 4096)])
+    return float(s @ y / max(s @ s, 1e-300))
+
+
+def pilot_surface(exp, grid, A, y, sigma, bins, pool):
+    """Surface albedo ``(n_pix,)`` for ``Sigma_t``'s contrast, from the data alone.
+
+    The deviations scale with ``albedo - x_surface`` and the surface is the unknown, so
+    the truth must not enter: a plug-in in two steps.  The best uniform map gives a
+    first surface and ``Sigma_t``; the Gaussian marginalized posterior mean under it,
+    converted back by :func:`clouds.surface_from_mean_map`, is the surface used.  On
+    earth-clouds the result is within 0.02 dB of one built on the true surface.
+    """
+    from .clouds import surface_from_mean_map
+    from .inference.gaussian import gaussian_posterior
+    from .inference.marginal import marginal_normal_equations
+    from .inference.priors import gaussian_precision
+
+    c = exp.scene.clouds
+    level = np.full(grid.n_pix, uniform_level(A, y))
+    x0 = surface_from_mean_map(level, grid, c.mean_cover, c.albedo)
+    covs, _ = cloud_covariance(exp, grid, x0[None])
+    ne = marginal_normal_equations(A, y, bins, sigma, executor=pool, **covs[0])
+    g = gaussian_posterior(ne, gaussian_precision(*grid.differences()), "auto", std=False)
+    return surface_from_mean_map(g.mean[0], grid, c.mean_cover, c.albedo)
+
+
+def level_covariances(exp, grid, tr, y_levels, sigma_levels, pool):
+    """``Sigma_t`` per noise level and band (``covs[k][b]``) and what to record of them."""
+    n_levels, n_bands, _ = y_levels.shape
+    if exp.reconstruction.marginalize.sigma_t != "from-clouds":
+        covs, info = cloud_covariance(exp, grid, np.zeros((n_bands, grid.n_pix)))
+        return [covs] * n_levels, [dict(info) for _ in range(n_levels)]
+    A, bins = tr["A"], tr["bin"][:]
+    covs, infos = [], []
+    for k in range(n_levels):
+        surface = np.stack([pilot_surface(exp, grid, A, y_levels[k, b], sigma_levels[k, b],
+                                          bins, pool) for b in range(n_bands)])
+        c_k, info = cloud_covariance(exp, grid, surface)
+        covs.append(c_k)
+        infos.append({**info, "surface": "estimated from the data (stages.pilot_surface)"})
+    return covs, infos
+
+
+@stage("reconstruct", "2", upstream=("transfer", "observe"),
        sections=("reconstruction", "grid"))
 def reconstruct_stage(ctx, out):
     exp = ctx.exp
-    tr, ob, sc = ctx.inputs["transfer"], ctx.inputs["observe"], ctx.inputs["scene"]
+    tr, ob = ctx.inputs["transfer"], ctx.inputs["observe"]
     grid = exp.grid.build()
     rec = exp.reconstruction
     y_levels, sigma_levels = ob["y_levels"][:], ob["sigma_levels"][:]
@@ -427,19 +476,22 @@ def reconstruct_stage(ctx, out):
     bar = ctx.progress("reconstruct", n_levels * len(variants), unit="solves")
     results = {}
     if rec.marginalize is not None:
-        covs, info = cloud_covariance(exp, grid, sc["x_surface"][:])
+        with ThreadPoolExecutor(2) as pool:
+            covs, infos = level_covariances(exp, grid, tr, y_levels, sigma_levels, pool)
+            results["marginalized"] = _solve_marginalized(tr, y_levels, sigma_levels, grid,
+                                                          rec, covs, bar, pool)
         # i.i.d. treatment (Fig. 6e): the clouds' mean variance per observation is added to
         # the noise, with the same Sigma_t the marginalization uses, but no correlations.
-        cloud_var = np.array([cloud_row_variance(tr["A"], c) for c in covs])
-        info["iid_extra_sigma"] = np.sqrt(cloud_var).tolist()
-        out.attrs["sigma_t"] = json.dumps(_json_safe(info))
+        cloud_var = np.array([[cloud_row_variance(tr["A"], c) for c in c_k] for c_k in covs])
+        for info, var in zip(infos, cloud_var):
+            info["iid_extra_sigma"] = np.sqrt(var).tolist()
+        out.attrs["sigma_t"] = json.dumps(_json_safe(infos))
     for v in variants:
-        if v == "marginalized":
-            results[v] = _solve_marginalized(tr, y_levels, sigma_levels, grid, rec, covs, bar)
-        elif v == "iid":
-            results[v] = _solve_levels(tr["A"], y_levels,
-                                       np.sqrt(sigma_levels**2 + cloud_var[None, :]), grid,
-                                       rec, bar, ctx.executor)
+        if v in results:
+            continue
+        if v == "iid":
+            results[v] = _solve_levels(tr["A"], y_levels, np.sqrt(sigma_levels**2 + cloud_var),
+                                       grid, rec, bar, ctx.executor)
         elif v == "baseline":
             results[v] = _solve_levels(tr["A"], ob["y_mean_levels"][:],
                                        ob["sigma_mean_levels"][:], grid, rec, bar,

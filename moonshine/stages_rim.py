@@ -133,7 +133,7 @@ def rim_observe_stage(ctx, out):
     out.attrs["summary"] = out.attrs["summary"] + f", {n_real} realizations"
 
 
-@stage("reconstruct", extends("reconstruct", "2"), upstream=("transfer", "scene", "observe"),
+@stage("reconstruct", extends("reconstruct", "2"), upstream=("transfer", "observe"),
        sections=("reconstruction", "grid"), kinds=("rim",))
 def rim_reconstruct_stage(ctx, out):
     """The generic reconstruction, then one per level of every further realization

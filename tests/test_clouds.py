@@ -1,7 +1,9 @@
 """Cloud model: ISCCP-like statistics, exact latent covariance, AR(1) persistence."""
 
+import json
 import time
 
+import h5py
 import numpy as np
 import pytest
 from scipy.stats import multivariate_normal, norm
@@ -107,6 +109,15 @@ def test_cloudy_and_mean_maps():
                                atol=0.02)
 
 
+def test_surface_from_mean_map_inverts_the_mean_map():
+    grid = LatLonGrid(12, 6)
+    x = np.linspace(0.0, 0.9, grid.n_pix)
+    mean = C.mean_cloud_map(x[None], grid, 0.64, 0.6)[0]
+    np.testing.assert_allclose(C.surface_from_mean_map(mean, grid, 0.64, 0.6), x, atol=1e-12)
+    # Brighter than full cloud cover allows: the surface is clipped to albedo 1.
+    assert np.all(C.surface_from_mean_map(np.full(grid.n_pix, 2.0), grid) == 1.0)
+
+
 def test_deviation_covariance_uniform_surface():
     """Uniform surface 0.1 under clouds of albedo 0.6: t = 0.5 (c - E c); per pixel
     Var c = Phi2(h, h; rho) - Phi(h)^2 with h = mu / sqrt(1 + s^2), rho = 1 / (1 + s^2)
@@ -134,8 +145,6 @@ def test_deviation_covariance_uniform_surface():
 @pytest.fixture(scope="module")
 def clouds_run(tmp_path_factory):
     """configs/earth-clouds.yaml over four months, Gaussian prior: metrics.json."""
-    import json
-
     import yaml
 
     from moonshine import config, pipeline
@@ -172,3 +181,18 @@ def test_three_variants_are_scored_against_the_mean_cloud_map(clouds_run):
     assert by["marginalized"]["psnr_db"] > by["iid"]["psnr_db"] + 3.0
     assert by["baseline"]["psnr_db"] > by["marginalized"]["psnr_db"]
     assert (results / "figures" / "clouds.png").stat().st_size > 0
+
+
+def test_sigma_t_takes_the_surface_from_the_data(clouds_run):
+    """``Sigma_t`` scales with the contrast ``albedo - surface`` and the surface is the
+    unknown: the reconstruction estimates it (pilot_surface) and never opens the scene."""
+    from moonshine.pipeline import STAGES, register_stages
+
+    register_stages()
+    for (kind, name), st in STAGES.items():
+        if name == "reconstruct":
+            assert "scene" not in st.upstream, kind
+    (path,) = (clouds_run[1].parent / "cache" / "reconstruct").glob("*.h5")
+    with h5py.File(path) as f:
+        info = json.loads(f.attrs["sigma_t"])
+    assert "estimated from the data" in info[0]["surface"]
