@@ -30,7 +30,7 @@ figures: $(STAMP)
 	$(BIN)/moonshine table $(addprefix results/,$(FIG5)) | tee results/fig5-table.md
 
 bench: $(STAMP)
-	$(BIN)/python bench/run.py
+	OPENBLAS_NUM_THREADS=1 $(BIN)/python bench/run.py
 
 faults: $(STAMP)
 	$(BIN)/python -m pytest -q -s -m slow tests/test_faults.py

@@ -302,9 +302,10 @@ def deviation_covariance(grid, x_surface, n_days=365, mean_cover=MEAN_COVER,
 
     Deviations ``t_i = cloudy_map(x_surface, c_i) - mean_cloud_map(x_surface)`` over
     ``n_days`` days; they scale with the contrast ``albedo - x_surface``, so an inversion
-    passes a surface estimated from its data (``stages.pilot_surface``), not the truth.  The exponential length is fitted (weighted least squares) to the
-    empirical correlations between pixel pairs (at most ``max_pixels`` pixels, a seeded
-    random subset), binned in great-circle distance up to 3x the latent length.
+    passes a surface estimated from its data (``stages.pilot_surface``), not the truth.
+    The exponential length is fitted (weighted least squares) to the empirical
+    correlations between pixel pairs (at most ``max_pixels`` pixels, a seeded random
+    subset), binned in great-circle distance up to 3x the latent length.
     """
     x_surface = np.atleast_2d(np.asarray(x_surface, dtype=np.float64))
     cover = cloud_cover(grid, n_days, mean_cover, lifetime_days, length_km, (seed, 1),

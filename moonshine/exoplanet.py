@@ -396,7 +396,8 @@ def estimate_spin(t_jd, y, sigma, orbit, template, grid, radius_km, brdf,
        highest evidence wins.
 
     ``template`` (a :class:`Spin`) supplies the gauge that a light curve cannot fix: the
-    epoch and the prime meridian angle (the longitude origin of the map).
+    epoch and the prime meridian angle (the longitude origin of the map); its period and
+    pole only set the reference orientation of the uniform-planet trend.
     ``y``, ``sigma``: the light curve and its noise std (scalar or per point), in the
     units of :func:`transfer_matrix`.  ``progress(n)`` is called per evaluation.
     Returns a :class:`SpinFit`.

@@ -32,10 +32,11 @@ keeps the leading modes holding all but ``1e-9`` of its total signal-to-noise (a
 ``W Sigma`` for the compressed rows.  The compression is the stated approximation; the
 posterior of the chosen nights is recomputed exactly from all their rows.
 
-The prior strength is the maximum-likelihood ``lam`` of the Gaussian prior for the
-scene's truth map ``x`` (``lam = n_pix / x^T Q' x``, the prior "fitted" to a typical
-map), and the noise std follows the experiment's rule ``sigma = max(y) / 10^(psnr/20)``
-over all candidates, so random, uniform and planned sets share one noise level.
+The prior strength comes from a pilot campaign, never from the truth map: the K evenly
+spread times (or nights) with their own noise draw, by type-II maximum likelihood as in
+the reconstruction (:func:`pilot_prior_strength`).  The noise std follows the
+experiment's rule ``sigma = max(y) / 10^(psnr/20)`` over all candidates, so random,
+uniform and planned sets share one noise level and one prior.
 """
 
 import json
@@ -65,17 +66,19 @@ class Design:
     ranks: np.ndarray | None = None
 
 
-def map_prior_strength(x, Q, ridge=None):
-    """Maximum-likelihood scale ``lam`` of the prior ``N(0, (lam Q')^-1)`` for a map ``x``.
+def pilot_prior_strength(rows, noise_std, y, Q, strength="auto"):
+    """Prior precision scale ``lam`` of ``N(0, (lam Q')^-1)`` from pilot observations.
 
-    ``log p(x | lam) = n/2 log lam - lam/2 x^T Q' x + const`` peaks at
-    ``lam = n / (x^T Q' x)``.  Returns ``(lam, Q')`` with ``Q'`` dense.
+    A design needs its prior before the campaign; it is set on pilot data (``rows`` of
+    ``A``, observations ``y``, white noise ``noise_std``) by type-II maximum likelihood
+    (``strength='auto'``) or the configured dimensionless strength, exactly as the
+    reconstruction sets it.  Returns ``(lam, Q')`` with ``Q'`` dense.
     """
-    from .inference.gaussian import DEFAULT_RIDGE, prior_precision
+    from .inference.gaussian import accumulate, gaussian_posterior, prior_precision, row_chunks
 
-    Qp, _ = prior_precision(Q, DEFAULT_RIDGE if ridge is None else ridge)
-    x = np.asarray(x, float)
-    return len(x) / float(x @ Qp @ x), Qp
+    ne = accumulate(row_chunks(rows), y, noise_std)
+    g = gaussian_posterior(ne, Q, strength, std=False)
+    return float(g.lam[0]), prior_precision(Q)[0]
 
 
 def _whitened_eigenrows(rows, noise_std, P0, chunk=4096):
@@ -305,8 +308,6 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
         x_true = sc["x_true"][0]
     seconds = {"candidates": time.perf_counter() - t0}
     t1 = time.perf_counter()
-    lam, Qp = map_prior_strength(x_true, Q)
-    P0 = lam * Qp
     psnr = exp.noise.levels[0]
     y_clean = A @ x_true
     sigma = float(np.max(np.abs(y_clean)) / 10 ** (psnr / 20.0))
@@ -316,6 +317,18 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
     n_units = len(blocks) if nights else n_cand
     if budget > n_units:
         raise ValueError(f"--budget {budget} exceeds the {n_units} candidate {unit}")
+
+    def rows_of(units):
+        units = np.sort(np.asarray(units))
+        return np.concatenate([blocks[u] for u in units]) if nights else units
+
+    pilot = rows_of(_uniform(n_units, budget))
+    # A noise stream of its own ([seed, v] are the compared designs'): the pilot is not
+    # one of them.
+    pilot_noise = np.random.default_rng([exp.noise.seed, 2**31]).standard_normal(len(pilot))
+    lam, Qp = pilot_prior_strength(A[pilot], sigma, y_clean[pilot] + sigma * pilot_noise, Q,
+                                   exp.reconstruction.strength)
+    P0 = lam * Qp
     bar = bar_factory("plan", budget, unit=unit)
     B, e, _ = _whitened_eigenrows(A, sigma, P0)
     if nights:
@@ -326,10 +339,6 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
     del B
     seconds["plan"] = time.perf_counter() - t1
     t2 = time.perf_counter()
-
-    def rows_of(units):
-        units = np.sort(np.asarray(units))
-        return np.concatenate([blocks[u] for u in units]) if nights else units
 
     rng = np.random.default_rng(cfg.seed)
     variants = [("planned", design.chosen, None)]
@@ -370,7 +379,8 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
                "n_candidates": int(n_cand), "n_candidate_nights": int(len(blocks)),
                "n_pixels": int(grid.n_pix), "noise_sigma": sigma, "noise_psnr_db": psnr,
                "prior_lambda": lam,
-               "prior": "Gaussian derivative prior, lam = ML for the truth map",
+               "prior": "Gaussian derivative prior, lam by type-II ML on a pilot "
+                        f"campaign (the {budget} evenly spread {unit}, own noise draw)",
                "expected_information_gain_nats": float(design.gain_nats.sum()),
                "greedy_trace_final": float(design.trace[-1]),
                "random_mean": {k: float(np.mean([r[k] for r in random_runs]))

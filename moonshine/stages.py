@@ -483,7 +483,7 @@ def reconstruct_stage(ctx, out):
         # i.i.d. treatment (Fig. 6e): the clouds' mean variance per observation is added to
         # the noise, with the same Sigma_t the marginalization uses, but no correlations.
         cloud_var = np.array([[cloud_row_variance(tr["A"], c) for c in c_k] for c_k in covs])
-        for info, var in zip(infos, cloud_var):
+        for info, var in zip(infos, cloud_var, strict=True):
             info["iid_extra_sigma"] = np.sqrt(var).tolist()
         out.attrs["sigma_t"] = json.dumps(_json_safe(infos))
     for v in variants:

@@ -205,7 +205,11 @@ def _fit_inputs(exp, tr):
 
     jd = tr["row_jd_tt"][:]
     orbit = orbit_of(exp)
-    template = spin_of(exp, _instants(exp)[0][0])  # the ephemeris stage's epoch default
+    true = spin_of(exp, _instants(exp)[0][0])  # the ephemeris stage's epoch default
+    # Only the gauge a light curve cannot fix (epoch, prime meridian: the map's longitude
+    # origin) comes from the configured spin; period and pole are a fixed reference that
+    # the fit replaces, so the blind search never sees the true spin.
+    template = X.Spin(24.0, true.epoch_jd, 0.0, 0.0, true.prime_meridian_deg)
     brdf = get_brdf(exp.scene.brdf.model, **exp.scene.brdf.params)
     return jd, orbit, template, brdf
 
@@ -304,18 +308,20 @@ def exo_report_stage(ctx, out):
             - 180}
         if len(fits) > 1:
             extra["spin_fits"] = fits
-    diags = json.loads(rc.attrs["diagnostics"])
-    strength = float(np.ravel(diags[0][0]["gaussian_strength"])[0])
-    res = _resolution(exp, tr, rc, grid, strength)
     from .identifiability import resolution_figure, summary
 
-    extra["identifiability"] = summary(res, grid)
+    res = None
+    if "spin_fits" in rc.attrs:  # the planet report's resolution used A at the true spin
+        diags = json.loads(rc.attrs["diagnostics"])
+        res = _blind_resolution(exp, tr, rc, grid, diags[0][0]["gaussian_strength"])
+        extra["identifiability"] = {**summary(res, grid), "run": json.loads(
+            rc.attrs["runs"])[0], "band": exp.scene.bands[0], "spin": "fitted"}
     if exp.output.figures:
         figs = folder / "figures"
         figs.mkdir(exist_ok=True)
         _orbit_figure(figs / "orbit.png", eph, tr)
-        if not (figs / "resolution.png").exists():
-            resolution_figure(figs / "resolution.png", grid, res)
+        if res is not None:
+            resolution_figure(figs / "resolution.png", grid, res, title="at the fitted spin")
         if "periodogram_power" in rc:
             _spin_figure(figs / "spin_fit.png", rc, extra["spin_fit"], spin_true)
             _fit_light_curve(figs / "light_curve_fit.png", eph, tr, ctx.inputs["observe"], rc)
@@ -325,20 +331,17 @@ def exo_report_stage(ctx, out):
     os.replace(tmp, folder / "metrics.json")
 
 
-def _resolution(exp, tr, rc, grid, strength):
-    """Resolution of the first run: its rows of A (blind: A at the fitted spin)."""
+def _blind_resolution(exp, tr, rc, grid, strength):
+    """Resolution of the first run with ``A`` at the fitted spin (white noise)."""
     from .identifiability import resolution_from_transfer
 
     rows = P.sampling_rows(tr)[0]
-    if "spin_fits" in rc.attrs:
-        jd, orbit, template, brdf = _fit_inputs(exp, tr)
-        f0 = json.loads(rc.attrs["spin_fits"])[0]
-        spin = X.Spin(f0["period_h"], template.epoch_jd, f0["obliquity_deg"], f0["azimuth_deg"],
-                      template.prime_meridian_deg)
-        A = X.transfer_matrix(jd[rows], orbit, spin, grid, radius_km(exp), brdf)
-    else:
-        A = np.asarray(tr["A"][np.sort(rows)])
-    return resolution_from_transfer(A, grid, strength)
+    jd, orbit, template, brdf = _fit_inputs(exp, tr)
+    f0 = json.loads(rc.attrs["spin_fits"])[0]
+    spin = X.Spin(f0["period_h"], template.epoch_jd, f0["obliquity_deg"], f0["azimuth_deg"],
+                  template.prime_meridian_deg)
+    A = X.transfer_matrix(jd[rows], orbit, spin, grid, radius_km(exp), brdf)
+    return resolution_from_transfer(A, grid, float(np.ravel(strength)[0]))
 
 
 def _days(eph, tr):

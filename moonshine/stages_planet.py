@@ -283,7 +283,7 @@ def entry_realizations(tr):
                     np.int64)
 
 
-@stage("observe", "2", upstream=("ephemeris", "transfer", "scene"),
+@stage("observe", "3", upstream=("ephemeris", "transfer", "scene"),
        sections=("noise", "observations"), kinds=KIND)
 def planet_observe_stage(ctx, out):
     exp = ctx.exp
@@ -307,11 +307,15 @@ def planet_observe_stage(ctx, out):
 
         sigma = np.array([[S.noise_sigma(y_clean[:, r], p) if len(r) else np.zeros(n_bands)
                            for p in levels] for r in rows])
-        out["z_levels"] = draws(0)
-        if n_real > 1:
-            out["z_realizations"] = np.stack([draws(j) for j in range(1, n_real)])
-        out["entry_realization"] = entry_realizations(tr)
-        out["plausible_index"] = tr["plausible_index"][:]
+        z = [draws(j) for j in range(n_real)]
+        where = tr["plausible_index"][:]
+        # Each entry's noisy data, in the order of the transfer's sampling_rows: the
+        # reconstruction reads these and sigma, never the clean signal or the draws.
+        out["y_runs"] = np.concatenate(
+            [y_clean[:, r][None] + sigma[e][:, :, None] * z[j][:, :, where[r]]
+             for e, (r, j) in enumerate(zip(rows, entry_realizations(tr), strict=True))],
+            axis=2) if rows else np.zeros((len(levels), n_bands, 0))
+        out["entry_offsets"] = tr["sampling_offsets"][:]
         out["sigma_runs"] = sigma  # (entries, levels, bands)
         out.attrs["mode"] = "simulated"
         out.attrs["psnr_db"] = levels
@@ -331,10 +335,12 @@ def planet_observe_stage(ctx, out):
         rel = eph["phot_rel_sigma"][:]
         use &= np.isfinite(rel)
         clean = y_clean[band[use], row[use]]
-        s = rel[use] * clean
-        noise = np.random.default_rng(exp.noise.seed).standard_normal(s.shape)
-        y[band[use], row[use]] = clean + s * noise
-        sig[band[use], row[use]] = s
+        noisy = clean * (1.0 + rel[use] * np.random.default_rng(exp.noise.seed)
+                         .standard_normal(clean.shape))
+        y[band[use], row[use]] = noisy
+        # As for a measured file: the stated relative error of the measured flux (a sigma
+        # proportional to the clean signal would hand the inversion the clean signal).
+        sig[band[use], row[use]] = rel[use] * np.abs(noisy)
     else:
         f = eph["phot_flux"][:]
         use &= np.isfinite(f)
@@ -377,13 +383,17 @@ def runs_of(tr, ob):
 
 
 def run_data(ob, s, k, rows):
-    """Observations ``y`` and their std ``sigma`` (bands x len(rows), NaN where missing)."""
+    """Observations ``y`` and their std ``sigma`` (bands x len(rows), NaN where missing).
+
+    ``rows``: entry ``s``'s rows of ``A`` (``sampling_rows(tr)[s]``); ``k`` the noise level
+    (simulated) or None (a photometry file).
+    """
     if ob.attrs["mode"] == "simulated":
-        y_clean = ob["y_clean"][:][:, rows]
+        lo, hi = (int(v) for v in ob["entry_offsets"][s:s + 2])
+        if hi - lo != len(rows):
+            raise ValueError(f"entry {s}: {len(rows)} rows asked, {hi - lo} observed")
         sigma = ob["sigma_runs"][s, k][:, None] * np.ones(len(rows))
-        j = int(ob["entry_realization"][s])
-        z = ob["z_levels"][k] if j == 0 else ob["z_realizations"][j - 1, k]
-        return y_clean + sigma * z[:, ob["plausible_index"][:][rows]], sigma
+        return ob["y_runs"][k, :, lo:hi], sigma
     return ob["y_obs"][:][:, rows], ob["sigma_obs"][:][:, rows]
 
 
@@ -560,7 +570,7 @@ def _tables(folder, runs):
     (folder / "runs.md").write_text("\n".join(md) + "\n")
 
 
-@stage("report", "2", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
+@stage("report", "3", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
                                  "reconstruct"), sections=("output",), kinds=KIND)
 def planet_report_stage(ctx, out):
     import time
@@ -606,6 +616,7 @@ def planet_report_stage(ctx, out):
             res["strength"] = per_band[bands[0]]["strength"]
         results.append(res)
         cover.append((cov, frac, seen, rows))
+    ident = _identifiability(grid, A, ob, runs, rows_of, diags, bands)
     n_real = int(tr.attrs.get("realizations", 1))
     shown, combined = combine_realizations(runs, results, n_real)
     first = combined[0]
@@ -639,6 +650,8 @@ def planet_report_stage(ctx, out):
             "the repeats, spread: sample std, standard error of the mean, extremes")
     if len(combined) > 1:
         metrics["runs"] = combined
+    if ident is not None:
+        metrics["identifiability"] = ident[1]
 
     def build(tmp):
         _tables(tmp, combined)
@@ -646,6 +659,11 @@ def planet_report_stage(ctx, out):
             _figures(tmp / "figures", exp, grid, eph, tr, ob, x_true, x_hat_r[shown],
                      x_std_r[shown], [runs[i] for i in shown], combined,
                      [cover[i] for i in shown], single=[results[i] for i in shown])
+            if ident is not None:
+                from .identifiability import resolution_figure
+
+                resolution_figure(tmp / "figures" / "resolution.png", grid, ident[0],
+                                  title=f"{_run_label(ident[1]['run'])}, {ident[1]['band']}")
         with h5py.File(tmp / "reconstruction.h5", "w") as f:
             for name, data in (("x_hat", x_hat_r[0]), ("x_std", x_std_r[0]), ("x_true", x_true),
                                ("coverage", cover[0][0]), ("x_hat_runs", x_hat_r),
@@ -662,6 +680,31 @@ def planet_report_stage(ctx, out):
         return metrics
 
     S.publish(ctx.results_dir, build)
+
+
+def _identifiability(grid, A, ob, runs, rows_of, diags, bands):
+    """Resolution matrix of the run with the most observations in the main band (V if
+    present), its rows weighted by ``1 / sigma`` as the reconstruction weighted them, at
+    the reconstruction's Gaussian strength: ``(resolution, summary)``, or None on grids
+    too large for a dense ``R``."""
+    from .identifiability import MAX_PIXELS, resolution_from_transfer, summary
+
+    if grid.n_pix > MAX_PIXELS:
+        return None
+    main = bands.index("V") if "V" in bands else 0
+    picked = []
+    for r, (s, k, _) in enumerate(runs):
+        y, sig = run_data(ob, s, k, rows_of[s])
+        ok = np.isfinite(y[main]) & np.isfinite(sig[main]) & (sig[main] > 0)
+        picked.append((int(ok.sum()), -r, r, rows_of[s][ok], sig[main][ok]))
+    n, _, r, rows, sig = max(picked, key=lambda p: p[:2])
+    if n == 0:
+        return None
+    order = np.argsort(rows)
+    strength = float(np.ravel(diags[r][main]["gaussian_strength"])[0])
+    res = resolution_from_transfer(np.asarray(A[rows[order]]), grid, strength,
+                                   weights=1.0 / sig[order])
+    return res, {**summary(res, grid), "run": runs[r][2], "band": bands[main]}
 
 
 # --- figures -----------------------------------------------------------------------------

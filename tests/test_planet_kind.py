@@ -268,8 +268,12 @@ def test_moonshine_run_small_planet_config(tmp_path):
     assert m["psnr_db"] == m["runs"][0]["psnr_db"]
     assert m["phase_correction"] == "mallama-hilton-2018"
     assert (out / "runs.csv").read_text().splitlines()[0].startswith("sampling,n,")
-    for fig in ("runs", "longitude_profiles", "contribution", "light_curve"):
+    for fig in ("runs", "longitude_profiles", "contribution", "light_curve", "resolution"):
         assert (out / "figures" / f"{fig}.png").stat().st_size > 1000
+    # Identifiability of the run with the most data: 16 rows resolve at most 16 dof.
+    ident = m["identifiability"]
+    assert ident["run"]["sampling"] == "uniform" and ident["band"] == "gray"
+    assert 0.0 < ident["dof"] <= 16.0
 
 
 def test_realizations_report_the_mean_and_spread_of_repeats(tmp_path):

@@ -88,9 +88,10 @@ def test_compression_keeps_a_low_rank_block_exactly():
     assert W.T @ W == pytest.approx(Bn.T @ Bn, abs=1e-10)
 
 
-def test_map_prior_strength_recovers_the_sampling_prior():
-    """Maps drawn from N(0, (lam Q')^-1) with lam = 40 give back lam within the ML
-    estimator's spread (relative std sqrt(2 / n_pix) = 3% on 48x24)."""
+def test_pilot_prior_strength_recovers_the_sampling_prior():
+    """Maps drawn from N(0, (lam Q')^-1) with lam = 40, observed pixel by pixel with
+    little noise: the pilot's type-II ML gives back lam within the estimator's spread
+    (relative std about sqrt(2 / n_pix) = 3% on 48x24)."""
     from moonshine.inference.gaussian import prior_precision
 
     grid = LatLonGrid(48, 24)
@@ -102,7 +103,8 @@ def test_map_prior_strength_recovers_the_sampling_prior():
     est = []
     for _ in range(4):
         x = np.linalg.solve(L.T, rng.standard_normal(grid.n_pix))  # cov = (L L^T)^-1
-        est.append(PL.map_prior_strength(x, Q)[0])
+        y = x + 1e-3 * rng.standard_normal(grid.n_pix)
+        est.append(PL.pilot_prior_strength(np.eye(grid.n_pix), 1e-3, y, Q)[0])
     assert np.mean(est) == pytest.approx(40.0, rel=3 * np.sqrt(2.0 / grid.n_pix) / 2)
 
 
