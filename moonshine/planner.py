@@ -323,8 +323,8 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
         return np.concatenate([blocks[u] for u in units]) if nights else units
 
     pilot = rows_of(_uniform(n_units, budget))
-    # A noise stream of its own ([seed, v] are the compared designs'): the pilot is not
-    # one of them.
+    # The pilot observes the uniform design's times with a noise stream of its own
+    # ([seed, v] are the compared designs' draws).
     pilot_noise = np.random.default_rng([exp.noise.seed, 2**31]).standard_normal(len(pilot))
     lam, Qp = pilot_prior_strength(A[pilot], sigma, y_clean[pilot] + sigma * pilot_noise, Q,
                                    exp.reconstruction.strength)

@@ -397,15 +397,30 @@ def _solve_marginalized(tr, y_levels, sigma_levels, grid, rec, covs, bar, pool):
     x_std = np.empty_like(x_hat)
     diags = []
     for k in range(n_levels):
-        d_k = {}
+        d_k = []
         for b in range(n_bands):
             ne = marginal_normal_equations(A, y_levels[k, b], bins, sigma_levels[k, b],
                                            executor=pool, **covs[k][b])
-            xb, sb, d_k = solve(ne, grid, rec)
+            xb, sb, d = solve(ne, grid, rec)
             x_hat[k, b], x_std[k, b] = xb[0], sb[0]
-        diags.append(d_k)
+            d_k.append(d)
+        diags.append(merge_band_diagnostics(d_k))
         bar.update()
     return x_hat, x_std, diags
+
+
+def merge_band_diagnostics(ds):
+    """One diagnostics dict for bands solved one at a time, laid out as a joint solve's:
+    per-band values side by side (lists joined, numbers in band order), text once."""
+    out = {}
+    for key, v in ds[0].items():
+        if isinstance(v, str):
+            out[key] = v
+        elif isinstance(v, list):
+            out[key] = [item for d in ds for item in d[key]]
+        else:
+            out[key] = np.concatenate([np.ravel(d[key]) for d in ds]).tolist()
+    return out
 
 
 def uniform_level(A, y):
@@ -455,7 +470,7 @@ def level_covariances(exp, grid, tr, y_levels, sigma_levels, pool):
     return covs, infos
 
 
-@stage("reconstruct", "2", upstream=("transfer", "observe"),
+@stage("reconstruct", "3", upstream=("transfer", "observe"),
        sections=("reconstruction", "grid"))
 def reconstruct_stage(ctx, out):
     exp = ctx.exp
@@ -482,7 +497,14 @@ def reconstruct_stage(ctx, out):
                                                           rec, covs, bar, pool)
         # i.i.d. treatment (Fig. 6e): the clouds' mean variance per observation is added to
         # the noise, with the same Sigma_t the marginalization uses, but no correlations.
-        cloud_var = np.array([[cloud_row_variance(tr["A"], c) for c in c_k] for c_k in covs])
+        row_var = {}  # a configured Sigma_t is one object for every level and band
+
+        def variance(c):
+            if id(c) not in row_var:
+                row_var[id(c)] = cloud_row_variance(tr["A"], c)
+            return row_var[id(c)]
+
+        cloud_var = np.array([[variance(c) for c in c_k] for c_k in covs])
         for info, var in zip(infos, cloud_var, strict=True):
             info["iid_extra_sigma"] = np.sqrt(var).tolist()
         out.attrs["sigma_t"] = json.dumps(_json_safe(infos))

@@ -308,20 +308,22 @@ def exo_report_stage(ctx, out):
             - 180}
         if len(fits) > 1:
             extra["spin_fits"] = fits
-    from .identifiability import resolution_figure, summary
+    from .identifiability import resolution_figure
 
-    res = None
-    if "spin_fits" in rc.attrs:  # the planet report's resolution used A at the true spin
-        diags = json.loads(rc.attrs["diagnostics"])
-        res = _blind_resolution(exp, tr, rc, grid, diags[0][0]["gaussian_strength"])
-        extra["identifiability"] = {**summary(res, grid), "run": json.loads(
-            rc.attrs["runs"])[0], "band": exp.scene.bands[0], "spin": "fitted"}
+    ident = None
+    if "spin_fits" in rc.attrs:  # the planet report leaves it: A must be at the fitted spin
+        ident = P.identifiability(grid, ctx.inputs["observe"], P.runs_of(tr, ctx.inputs[
+            "observe"]), P.sampling_rows(tr), json.loads(rc.attrs["diagnostics"]),
+            list(exp.scene.bands), _fitted_transfer(exp, tr, rc))
+    if ident is not None:
+        extra["identifiability"] = {**ident[1], "spin": "fitted"}
     if exp.output.figures:
         figs = folder / "figures"
         figs.mkdir(exist_ok=True)
         _orbit_figure(figs / "orbit.png", eph, tr)
-        if res is not None:
-            resolution_figure(figs / "resolution.png", grid, res, title="at the fitted spin")
+        if ident is not None:
+            resolution_figure(figs / "resolution.png", grid, ident[0],
+                              title="at the fitted spin: ")
         if "periodogram_power" in rc:
             _spin_figure(figs / "spin_fit.png", rc, extra["spin_fit"], spin_true)
             _fit_light_curve(figs / "light_curve_fit.png", eph, tr, ctx.inputs["observe"], rc)
@@ -331,17 +333,19 @@ def exo_report_stage(ctx, out):
     os.replace(tmp, folder / "metrics.json")
 
 
-def _blind_resolution(exp, tr, rc, grid, strength):
-    """Resolution of the first run with ``A`` at the fitted spin (white noise)."""
-    from .identifiability import resolution_from_transfer
-
-    rows = P.sampling_rows(tr)[0]
+def _fitted_transfer(exp, tr, rc):
+    """``transfer_rows(r, rows)``: run ``r``'s rows of ``A`` at that run's fitted spin."""
     jd, orbit, template, brdf = _fit_inputs(exp, tr)
-    f0 = json.loads(rc.attrs["spin_fits"])[0]
-    spin = X.Spin(f0["period_h"], template.epoch_jd, f0["obliquity_deg"], f0["azimuth_deg"],
-                  template.prime_meridian_deg)
-    A = X.transfer_matrix(jd[rows], orbit, spin, grid, radius_km(exp), brdf)
-    return resolution_from_transfer(A, grid, float(np.ravel(strength)[0]))
+    fits = json.loads(rc.attrs["spin_fits"])
+    grid = exp.grid.build()
+
+    def transfer_rows(r, rows):
+        f = fits[r]
+        spin = X.Spin(f["period_h"], template.epoch_jd, f["obliquity_deg"], f["azimuth_deg"],
+                      template.prime_meridian_deg)
+        return X.transfer_matrix(jd[rows], orbit, spin, grid, radius_km(exp), brdf)
+
+    return transfer_rows
 
 
 def _days(eph, tr):

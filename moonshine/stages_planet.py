@@ -20,15 +20,18 @@ solver, the scores, the atomic publishing of results).
   realization, ``default_rng([noise.seed, level])`` or ``[noise.seed, level, j]`` for a
   repeat ``j >= 1``, so a time's noise is the same in every run that observes it), or
   the file's values and uncertainties (``observations.simulate`` replaces the values by
-  a simulation with the file's relative uncertainties).
+  a simulation with the file's relative uncertainties).  Simulated data are stored per
+  entry (``y_runs``, levels x bands x rows, split by ``entry_offsets``) with
+  ``sigma_runs``: the reconstruction reads only these, never the clean signal.
 * ``reconstruct``: one reconstruction per run (sampling x realization x noise level) and
   band, from normal equations accumulated over that band's rows, whitened by each row's
   sigma.
 * ``report``: ``metrics.json`` with ``runs`` (``sampling``, ``n``, ``psnr_db``,
   ``pearson_r``, ``ssim``, ``lon_profile_r``; with several realizations their means, a
-  ``spread`` and the ``per_realization`` values), tables ``runs.csv`` / ``runs.md``, and
-  figures (a row of maps, longitude profiles, contribution maps, false colour; maps of
-  realization 0).
+  ``spread`` and the ``per_realization`` values) and ``identifiability`` (the run with
+  the most observations in the main band), tables ``runs.csv`` / ``runs.md``, and
+  figures (a row of maps, longitude profiles, contribution maps, false colour,
+  ``resolution.png``; maps of realization 0).
 """
 
 import hashlib
@@ -570,7 +573,7 @@ def _tables(folder, runs):
     (folder / "runs.md").write_text("\n".join(md) + "\n")
 
 
-@stage("report", "3", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
+@stage("report", "4", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
                                  "reconstruct"), sections=("output",), kinds=KIND)
 def planet_report_stage(ctx, out):
     import time
@@ -616,7 +619,9 @@ def planet_report_stage(ctx, out):
             res["strength"] = per_band[bands[0]]["strength"]
         results.append(res)
         cover.append((cov, frac, seen, rows))
-    ident = _identifiability(grid, A, ob, runs, rows_of, diags, bands)
+    # A blind exoplanet fit's resolution needs A at the fitted spin: its report adds it.
+    ident = None if "spin_fits" in rc.attrs else identifiability(
+        grid, ob, runs, rows_of, diags, bands, lambda r, rows: np.asarray(A[rows]))
     n_real = int(tr.attrs.get("realizations", 1))
     shown, combined = combine_realizations(runs, results, n_real)
     first = combined[0]
@@ -663,7 +668,7 @@ def planet_report_stage(ctx, out):
                 from .identifiability import resolution_figure
 
                 resolution_figure(tmp / "figures" / "resolution.png", grid, ident[0],
-                                  title=f"{_run_label(ident[1]['run'])}, {ident[1]['band']}")
+                                  title=f"{_run_label(ident[1]['run'])}, {ident[1]['band']}: ")
         with h5py.File(tmp / "reconstruction.h5", "w") as f:
             for name, data in (("x_hat", x_hat_r[0]), ("x_std", x_std_r[0]), ("x_true", x_true),
                                ("coverage", cover[0][0]), ("x_hat_runs", x_hat_r),
@@ -682,11 +687,12 @@ def planet_report_stage(ctx, out):
     S.publish(ctx.results_dir, build)
 
 
-def _identifiability(grid, A, ob, runs, rows_of, diags, bands):
+def identifiability(grid, ob, runs, rows_of, diags, bands, transfer_rows):
     """Resolution matrix of the run with the most observations in the main band (V if
     present), its rows weighted by ``1 / sigma`` as the reconstruction weighted them, at
     the reconstruction's Gaussian strength: ``(resolution, summary)``, or None on grids
-    too large for a dense ``R``."""
+    too large for a dense ``R``.  ``transfer_rows(r, rows)``: run ``r``'s rows of ``A``
+    (sorted ``rows``)."""
     from .identifiability import MAX_PIXELS, resolution_from_transfer, summary
 
     if grid.n_pix > MAX_PIXELS:
@@ -702,7 +708,7 @@ def _identifiability(grid, A, ob, runs, rows_of, diags, bands):
         return None
     order = np.argsort(rows)
     strength = float(np.ravel(diags[r][main]["gaussian_strength"])[0])
-    res = resolution_from_transfer(np.asarray(A[rows[order]]), grid, strength,
+    res = resolution_from_transfer(transfer_rows(r, rows[order]), grid, strength,
                                    weights=1.0 / sig[order])
     return res, {**summary(res, grid), "run": runs[r][2], "band": bands[main]}
 

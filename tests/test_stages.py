@@ -3,7 +3,7 @@
 import numpy as np
 
 from moonshine.grids import LatLonGrid
-from moonshine.stages import noise_sigma, sunlit_and_seen_from_moon
+from moonshine.stages import merge_band_diagnostics, noise_sigma, sunlit_and_seen_from_moon
 
 
 def test_fig4_region_geometry():
@@ -23,3 +23,15 @@ def test_fig4_region_geometry():
 def test_noise_from_psnr():
     y = np.array([[1.0, -4.0, 2.0]])
     assert np.allclose(noise_sigma(y, 60.0), 4.0e-3)
+
+
+def test_band_diagnostics_merge_like_a_joint_solve():
+    """Bands solved one at a time report as a joint solve does: one entry per band."""
+    d = [{"strength": np.array([0.5]), "gaussian_strength": 2.0, "iterations": [7],
+          "objective": [[3.0, 2.0]], "strength_method": "evidence"},
+         {"strength": np.array([0.25]), "gaussian_strength": 4.0, "iterations": [9],
+          "objective": [[5.0]], "strength_method": "evidence"}]
+    m = merge_band_diagnostics(d)
+    assert m == {"strength": [0.5, 0.25], "gaussian_strength": [2.0, 4.0],
+                 "iterations": [7, 9], "objective": [[3.0, 2.0], [5.0]],
+                 "strength_method": "evidence"}
