@@ -445,6 +445,20 @@ class Marginalize(Strict):
             raise ValueError("must be 'from-clouds' or a positive number (albedo units)")
         return float(v)
     length_deg: float = Field(10.0, gt=0, le=180)
+    # Correlation of the deviations across days, exp(-days / persistence_days): None
+    # treats nights as independent (the paper's Eq. 3), 'from-clouds' uses the scene's
+    # cloud lifetime_days.
+    persistence_days: Any = None
+
+    @field_validator("persistence_days")
+    @classmethod
+    def _persistence(cls, v):
+        if v is None or v == "from-clouds":
+            return v
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
+                math.isfinite(v) and v > 0):
+            raise ValueError("must be null, 'from-clouds' or a positive number of days")
+        return float(v)
 
 
 class Reconstruction(Strict):

@@ -187,7 +187,7 @@ def transfer_stage(ctx, out):
 
 # --- scene, observe -----------------------------------------------------------------
 
-@stage("scene", "2", upstream=("ephemeris", "observability"), sections=("grid", "scene"))
+@stage("scene", "3", upstream=("ephemeris", "observability"), sections=("grid", "scene"))
 def scene_stage(ctx, out):
     from .scene import build_scene
 
@@ -200,6 +200,8 @@ def scene_stage(ctx, out):
         bin_day = np.floor(first - np.floor(jd[0] - 0.5) - 0.5).astype(np.int64)
     arrays, attrs = build_scene(exp.scene.model_dump(mode="json"), grid, bin_day=bin_day,
                                 base_dir=exp._base_dir)
+    if bin_day is not None:
+        arrays["bin_day"] = bin_day  # each night's cloud day, for the persistence model
     for k, v in arrays.items():
         out[k] = v
     for k, v in attrs.items():
@@ -239,7 +241,7 @@ def _noisy(y_clean, levels, seed, stream=0):
     return y_all, sigma_all
 
 
-@stage("observe", "2", upstream=("transfer", "scene"), sections=("noise",))
+@stage("observe", "3", upstream=("transfer", "scene"), sections=("noise",))
 def observe_stage(ctx, out):
     exp = ctx.exp
     tr, sc = ctx.inputs["transfer"], ctx.inputs["scene"]
@@ -258,6 +260,7 @@ def observe_stage(ctx, out):
         out["y_mean_clean"] = y_mean
         out["y_mean_levels"], out["sigma_mean_levels"] = _noisy(y_mean, levels, exp.noise.seed,
                                                                 stream=1)
+        out["bin_day"] = sc["bin_day"][:]  # when each night was observed: timing, not truth
     out.attrs["psnr_db"] = levels
     out.attrs["summary"] = (f"{y_clean.shape[1]} observations x {y_clean.shape[0]} band(s) at "
                             f"PSNR {', '.join(f'{v:g}' for v in levels)} dB")
@@ -387,20 +390,44 @@ def cloud_row_variance(A, cov):
     return total / max(n, 1)
 
 
-def _solve_marginalized(tr, y_levels, sigma_levels, grid, rec, covs, bar, pool):
-    """Reconstructions with the nightly cloud deviations marginalized out (Eq. 3), per band."""
-    from .inference.marginal import marginal_normal_equations
+def persistence_rho(exp):
+    """Correlation per day of the cloud deviations (``marginalize.persistence_days``), or
+    None for independent nights."""
+    tau = exp.reconstruction.marginalize.persistence_days
+    if tau is None:
+        return None
+    return float(np.exp(-1.0 / (exp.scene.clouds.lifetime_days if tau == "from-clouds"
+                                 else tau)))
+
+
+def _solve_marginalized(tr, ob, y_levels, sigma_levels, grid, rec, covs, bar, pool, rho):
+    """Reconstructions with the nightly cloud deviations marginalized out, per band: Eq. 3
+    (``rho`` None), or with deviations correlated ``rho`` per day across nights."""
+    from .inference.marginal import (
+        covariance_factor,
+        marginal_normal_equations,
+        persistent_normal_equations,
+    )
 
     n_levels, n_bands, _ = y_levels.shape
     A, bins = tr["A"], tr["bin"][:]
     x_hat = np.empty((n_levels, n_bands, grid.n_pix))
     x_std = np.empty_like(x_hat)
-    diags = []
+    diags, factors = [], {}
     for k in range(n_levels):
         d_k = []
         for b in range(n_bands):
-            ne = marginal_normal_equations(A, y_levels[k, b], bins, sigma_levels[k, b],
-                                           executor=pool, **covs[k][b])
+            cov = covs[k][b]
+            if rho is None:
+                ne = marginal_normal_equations(A, y_levels[k, b], bins, sigma_levels[k, b],
+                                               executor=pool, **cov)
+            else:
+                if id(cov) not in factors:  # a configured Sigma_t: one factor for all
+                    factors[id(cov)] = cov.get("factor")
+                    if factors[id(cov)] is None:
+                        factors[id(cov)] = covariance_factor(cov["sigma_t"])
+                ne = persistent_normal_equations(A, y_levels[k, b], bins, ob["bin_day"][:],
+                                                 sigma_levels[k, b], factors[id(cov)], rho)
             xb, sb, d = solve(ne, grid, rec)
             x_hat[k, b], x_std[k, b] = xb[0], sb[0]
             d_k.append(d)
@@ -493,8 +520,11 @@ def reconstruct_stage(ctx, out):
     if rec.marginalize is not None:
         with ThreadPoolExecutor(2) as pool:
             covs, infos = level_covariances(exp, grid, tr, y_levels, sigma_levels, pool)
-            results["marginalized"] = _solve_marginalized(tr, y_levels, sigma_levels, grid,
-                                                          rec, covs, bar, pool)
+            rho = persistence_rho(exp)
+            results["marginalized"] = _solve_marginalized(tr, ob, y_levels, sigma_levels, grid,
+                                                          rec, covs, bar, pool, rho)
+        for info in infos:
+            info["persistence_rho_per_day"] = rho
         # i.i.d. treatment (Fig. 6e): the clouds' mean variance per observation is added to
         # the noise, with the same Sigma_t the marginalization uses, but no correlations.
         row_var = {}  # a configured Sigma_t is one object for every level and band

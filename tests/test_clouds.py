@@ -196,3 +196,26 @@ def test_sigma_t_takes_the_surface_from_the_data(clouds_run):
     with h5py.File(path) as f:
         info = json.loads(f.attrs["sigma_t"])
     assert "estimated from the data" in info[0]["surface"]
+
+
+def test_persistent_clouds_marginalized_through_the_config(clouds_run):
+    """``marginalize.persistence_days: from-clouds``: nights correlated exp(-1/3) per day,
+    as the simulated clouds; the solve still beats the i.i.d. treatment by far."""
+    import yaml
+
+    from moonshine import config, pipeline
+
+    work = clouds_run[1].parent
+    cfg = yaml.safe_load((work / "clouds.yaml").read_text())
+    cfg["reconstruction"]["marginalize"]["persistence_days"] = "from-clouds"
+    cfg["output"] = {"figures": False, "fits": False, "dir": str(work / "persistent")}
+    path = work / "persistent.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    records = pipeline.run(config.load(path), work / "cache")
+    assert [r["name"] for r in records if r.get("computed")] == ["reconstruct", "report"]
+    with h5py.File(next(r["path"] for r in records if r["name"] == "reconstruct")) as f:
+        assert json.loads(f.attrs["sigma_t"])[0]["persistence_rho_per_day"] == pytest.approx(
+            np.exp(-1.0 / 3.0))
+    by = {r["variant"]: r for r in json.loads(
+        (work / "persistent" / "metrics.json").read_text())["runs"]}
+    assert by["marginalized"]["psnr_db"] > by["iid"]["psnr_db"] + 3.0

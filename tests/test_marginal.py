@@ -137,3 +137,39 @@ def test_requires_exactly_one_covariance():
     grid, A, y, bins, Sigma_t, eta = binned_problem()
     with pytest.raises(ValueError):
         marginal_normal_equations(A, y, bins, eta)
+
+
+def test_persistent_normal_equations_equal_the_dense_correlated_covariance():
+    """Deviations correlated rho**|days| across nights (AR(1)): the Kalman whitening gives
+    exactly A^T C^-1 A etc. for the full C, which here is formed and inverted directly.
+    Two bins share day 1 (one deviation), days have gaps, and two sites' rows interleave."""
+    from moonshine.inference.marginal import persistent_normal_equations
+
+    rng = np.random.default_rng(3)
+    n_pix, k, eta, rho = 6, 3, 0.3, 0.6
+    bin_day = np.array([0, 1, 1, 4, 5, 9])
+    bins = np.repeat(np.arange(6), [3, 2, 4, 5, 3, 4])
+    bins[[3, 6]] = bins[[6, 3]]  # rows of bins 1 and 2 interleaved
+    A = rng.standard_normal((len(bins), n_pix))
+    y = rng.standard_normal((2, len(bins)))
+    F = 0.5 * rng.standard_normal((n_pix, k))
+    ne = persistent_normal_equations(A, y, bins, bin_day, eta, F, rho)
+    d = bin_day[bins]
+    C = rho ** np.abs(d[:, None] - d[None, :]) * (A @ F @ F.T @ A.T) + eta**2 * np.eye(len(d))
+    Ci = np.linalg.inv(C)
+    np.testing.assert_allclose(ne.AtA, A.T @ Ci @ A, atol=1e-10)
+    np.testing.assert_allclose(ne.Aty, A.T @ Ci @ y.T, atol=1e-10)
+    np.testing.assert_allclose(ne.yty, np.einsum("bi,ij,bj->b", y, Ci, y), atol=1e-10)
+    assert ne.logdet_C0 == pytest.approx(np.linalg.slogdet(C)[1], abs=1e-10)
+
+
+def test_persistence_zero_is_the_blockwise_marginal():
+    from moonshine.inference.marginal import persistent_normal_equations
+
+    _, A, y, bins, Sigma_t, eta = binned_problem()
+    F = covariance_factor(Sigma_t)
+    ne0 = persistent_normal_equations(A, y, bins, np.arange(bins.max() + 1) * 2, eta, F, 0.0)
+    ne = marginal_normal_equations(A, y, bins, eta, factor=F)
+    np.testing.assert_allclose(ne0.AtA, ne.AtA, atol=1e-10)
+    np.testing.assert_allclose(ne0.Aty, ne.Aty, atol=1e-10)
+    assert ne0.logdet_C0 == pytest.approx(ne.logdet_C0)

@@ -20,6 +20,7 @@ from .marginal import (
     covariance_factor,
     exponential_covariance,
     marginal_normal_equations,
+    persistent_normal_equations,
     whiten_bin,
 )
 from .priors import gaussian_precision, irls_weights, sparse_penalty
@@ -37,6 +38,7 @@ __all__ = [
     "gaussian_precision",
     "irls_weights",
     "marginal_normal_equations",
+    "persistent_normal_equations",
     "row_chunks",
     "sparse_map",
     "sparse_objective",

@@ -17,6 +17,15 @@ cheaper than Woodbury's ``rank x rank`` system.  ``A_i Sigma_t A_i^T`` is formed
 from the dense ``Sigma_t`` (exact) or from a low-rank factor ``F`` with
 ``Sigma_t ~ F F^T`` (:func:`covariance_factor`).
 
+Clouds persist for days, so deviations of nights ``g`` days apart are correlated,
+``Cov(t_i, t_j) = rho**g Sigma_t`` (AR(1) in days, as the cloud model).  With
+``Sigma_t = F F^T``, ``t_d = F s_d`` and the state ``s_d = rho^g s_{d-g} + sqrt(1 -
+rho^2g) e_d`` is a linear-Gaussian state-space model: a Kalman filter over days gives the
+innovations of every column of ``[A | y]`` at once (its gains do not depend on the
+data), and the whitened innovations are exactly the rows of ``C^-1/2 [A | y]`` for the
+full, no longer block-diagonal ``C`` (the prediction-error decomposition, Harvey 1989,
+Sec. 3.4).  :func:`persistent_normal_equations`; ``rho = 0`` is Eq. 3 again.
+
 The result is a :class:`.gaussian.NormalEquations` with ``C0 = C`` (``sigma = 1``
 for every band: ``eta`` and ``Sigma_t`` are in data units and shared by all bands),
 so the Gaussian and sparse solvers apply unchanged, and the Gaussian evidence is
@@ -138,4 +147,47 @@ def marginal_normal_equations(A, y, bins, eta, sigma_t=None, factor=None, execut
             np.concatenate([p[1] for p in parts]),
             sum(p[2] for p in parts),
         )
+    return acc.result(np.ones(y.shape[0]))
+
+
+def persistent_normal_equations(A, y, bins, bin_day, eta, factor, rho):
+    """Normal equations of the marginal likelihood with deviations persisting across days.
+
+    As :func:`marginal_normal_equations` with ``factor`` F (n_pix, k), but the deviation
+    of a night on day ``d`` is ``F s_d`` with the AR(1) state of the module docstring,
+    ``rho`` the correlation per day (0: independent nights; nights on one day share one
+    deviation).  ``bin_day`` (n_bins,) integer day of each bin.  Sequential over days:
+    per day the rows ``B = A_d F`` and a Kalman update of the state mean (one column per
+    column of ``[A | y]``) and covariance, ``O(m k (n_pix + k))`` for ``m`` rows.
+    """
+    if not 0.0 <= rho < 1.0:
+        raise ValueError(f"rho must be in [0, 1), got {rho}")
+    y = _as_bands(y)
+    n_pix, k = A.shape[1], factor.shape[1]
+    day_of_row = np.asarray(bin_day)[np.asarray(bins)]
+    # Rows of one day share the state; days in order (sites' nights may interleave).
+    groups = bin_rows(day_of_row)
+    days = np.unique(day_of_row)
+    mean = np.zeros((k, n_pix + y.shape[0]))  # predicted state, per column of [A | y]
+    cov = np.eye(k)
+    acc = _GramAccumulator(n_pix, y.shape[0])
+    prev_day = days[0] if len(days) else 0
+    for d, rows in zip(days, groups, strict=True):
+        g = rho ** float(d - prev_day)  # 1 on the first day: the stationary prior
+        mean *= g
+        cov = g * g * cov + (1.0 - g * g) * np.eye(k)
+        prev_day = d
+        A_d = np.asarray(A[rows], float)
+        B = A_d @ factor
+        V = np.hstack([A_d, y[:, rows].T]) - B @ mean  # innovations
+        PB = cov @ B.T
+        S = B @ PB
+        S[np.diag_indices_from(S)] += eta**2
+        R = sl.cholesky(S, lower=True, check_finite=False)
+        W = sl.solve_triangular(R, V, lower=True, check_finite=False)
+        acc.add(W[:, :n_pix], W[:, n_pix:], 2.0 * float(np.sum(np.log(np.diag(R)))))
+        G = sl.solve_triangular(R, PB.T, lower=True, check_finite=False)  # R^-1 B P
+        mean += G.T @ W
+        cov -= G.T @ G
+        cov = 0.5 * (cov + cov.T)
     return acc.result(np.ones(y.shape[0]))
