@@ -568,6 +568,9 @@ class Experiment(Strict):
                              "{lines, points, resolution_arcsec}")
         if self.noise.realizations > 1 and self.kind not in ("rim", "planet"):
             raise ValueError("noise.realizations > 1 is for kinds rim and planet")
+        if self.reconstruction.marginalize is not None and self.scene.clouds is None:
+            raise ValueError("reconstruction.marginalize needs scene.clouds (a time-varying "
+                             "map to marginalize)")
         return self
 
     @field_validator("sculpture")

@@ -510,10 +510,7 @@ def reconstruct_stage(ctx, out):
         raise ValueError("no observations: every time was rejected by the observability "
                          "limits (see `moonshine simulate --until observability`)")
     variants = ["plain"]
-    if rec.marginalize is not None:
-        if "y_mean_levels" not in ob:
-            raise ValueError("reconstruction.marginalize needs scene.clouds (a time-varying "
-                             "map to marginalize)")
+    if rec.marginalize is not None:  # the config ensures scene.clouds
         variants = ["marginalized", "iid", "baseline"]
     bar = ctx.progress("reconstruct", n_levels * len(variants), unit="solves")
     results = {}

@@ -48,6 +48,10 @@ BAD = [
     ("unknown site", lambda d: d.update(observer={"site": "paris"}), "observer.site"),
     ("unknown prior", lambda d: d.update(reconstruction={"prior": "tv"}),
      "reconstruction.prior"),
+    ("marginalize without clouds", lambda d: d.update(reconstruction={"marginalize": {}}),
+     "reconstruction.marginalize"),
+    ("negative persistence", lambda d: d.update(reconstruction={"marginalize": {
+        "persistence_days": -1}}), "reconstruction.marginalize.persistence_days"),
 ]
 
 

@@ -24,7 +24,8 @@ rho^2g) e_d`` is a linear-Gaussian state-space model: a Kalman filter over days 
 innovations of every column of ``[A | y]`` at once (its gains do not depend on the
 data), and the whitened innovations are exactly the rows of ``C^-1/2 [A | y]`` for the
 full, no longer block-diagonal ``C`` (the prediction-error decomposition, Harvey 1989,
-Sec. 3.4).  :func:`persistent_normal_equations`; ``rho = 0`` is Eq. 3 again.
+Sec. 3.4).  :func:`persistent_normal_equations`; with ``rho = 0`` and one night per day
+it is Eq. 3 again (nights on one day share one deviation, as in the scene).
 
 The result is a :class:`.gaussian.NormalEquations` with ``C0 = C`` (``sigma = 1``
 for every band: ``eta`` and ``Sigma_t`` are in data units and shared by all bands),
@@ -155,13 +156,14 @@ def persistent_normal_equations(A, y, bins, bin_day, eta, factor, rho):
 
     As :func:`marginal_normal_equations` with ``factor`` F (n_pix, k), but the deviation
     of a night on day ``d`` is ``F s_d`` with the AR(1) state of the module docstring,
-    ``rho`` the correlation per day (0: independent nights; nights on one day share one
-    deviation).  ``bin_day`` (n_bins,) integer day of each bin.  Sequential over days:
-    per day the rows ``B = A_d F`` and a Kalman update of the state mean (one column per
-    column of ``[A | y]``) and covariance, ``O(m k (n_pix + k))`` for ``m`` rows.
+    ``rho`` the correlation per day (0: independent days, 1: one deviation for all; nights
+    on one day share one deviation).  ``bin_day`` (n_bins,) integer day of each bin.
+    Sequential over days: per day the rows ``B = A_d F`` and a Kalman update of the state
+    mean (one column per column of ``[A | y]``) and covariance, ``O(m k (n_pix + k))``
+    for ``m`` rows.
     """
-    if not 0.0 <= rho < 1.0:
-        raise ValueError(f"rho must be in [0, 1), got {rho}")
+    if not 0.0 <= rho <= 1.0:
+        raise ValueError(f"rho must be in [0, 1], got {rho}")
     y = _as_bands(y)
     n_pix, k = A.shape[1], factor.shape[1]
     day_of_row = np.asarray(bin_day)[np.asarray(bins)]
