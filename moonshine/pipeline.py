@@ -194,6 +194,7 @@ def run(exp, cache_dir, until=None, force=False, progress=None, summary=None, ex
     ``summary(name, path)`` is called after each stage (for the CLI's report).
     """
     from .executor import LocalExecutor
+    from .inference.operators import close_files
 
     executor = executor or LocalExecutor()
     progress = progress or silent
@@ -226,6 +227,7 @@ def run(exp, cache_dir, until=None, force=False, progress=None, summary=None, ex
                     force=force)
         finally:
             inputs.close()
+            close_files()  # HDF5 files the row sources opened in this process
         paths[name] = path
         rec = {**row, "path": path, "computed": computed, "seconds": time.perf_counter() - t0}
         records.append(rec)

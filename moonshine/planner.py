@@ -82,7 +82,7 @@ def pilot_prior_strength(rows, noise_std, y, Q, strength="auto"):
 
 
 def _whitened_eigenrows(rows, noise_std, P0, chunk=4096):
-    """``B = A V / s`` in the eigenbasis of ``P0 = V diag(p) V^T``; returns (B, 1/p, V)."""
+    """``B = A V / s`` in the eigenbasis of ``P0 = V diag(p) V^T``; returns (B, 1/p)."""
     p, V = sl.eigh(P0, check_finite=False)
     if p.min() <= 0:
         raise ValueError("the prior precision must be positive definite")
@@ -92,7 +92,7 @@ def _whitened_eigenrows(rows, noise_std, P0, chunk=4096):
     for lo in range(0, n_rows, chunk):
         hi = min(lo + chunk, n_rows)
         B[lo:hi] = (np.asarray(rows[lo:hi], float) @ V) / s[lo:hi, None]
-    return B, 1.0 / p, V
+    return B, 1.0 / p
 
 
 def greedy_times(rows, noise_std, P0, k, criterion="A", progress=None):
@@ -102,7 +102,7 @@ def greedy_times(rows, noise_std, P0, k, criterion="A", progress=None):
     (n_pix, n_pix, dense), in 1 / (map units)^2.  Each row is chosen at most once.
     Returns a :class:`Design`.
     """
-    B, e, _ = _whitened_eigenrows(rows, noise_std, P0)
+    B, e = _whitened_eigenrows(rows, noise_std, P0)
     return _greedy_rows(B, e, k, criterion, progress)
 
 
@@ -182,7 +182,7 @@ def greedy_blocks(rows, blocks, noise_std, P0, k, criterion="A", tol=1e-9, max_r
     :class:`Design` has ``ranks`` (compressed rank per block) and its gains and trace
     use the compressed blocks.
     """
-    B, e, _ = _whitened_eigenrows(rows, noise_std, P0)
+    B, e = _whitened_eigenrows(rows, noise_std, P0)
     return _greedy_blocks(B, e, blocks, k, criterion, tol, max_rank, progress)
 
 
@@ -330,7 +330,7 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
                                    exp.reconstruction.strength)
     P0 = lam * Qp
     bar = bar_factory("plan", budget, unit=unit)
-    B, e, _ = _whitened_eigenrows(A, sigma, P0)
+    B, e = _whitened_eigenrows(A, sigma, P0)
     if nights:
         design = _greedy_blocks(B, e, blocks, budget, cfg.criterion, progress=bar.update)
     else:

@@ -268,7 +268,7 @@ def observe_stage(ctx, out):
 
 # --- reconstruct --------------------------------------------------------------------
 
-def _normal_equations(A, y, sigma, executor=None, n_pix=None, budget_gb=4.0):
+def _normal_equations(A, y, sigma, executor=None, budget_gb=4.0):
     """One pass over the rows of ``A``: normal equations for all right-hand sides.
 
     Grids whose normal matrix fits the memory budget get it explicitly (row chunks

@@ -77,10 +77,10 @@ def radius_km(exp):
 
 @dataclass
 class _Switch(Stage):
-    """A planet-kind stage that runs ``exo_run`` for experiments with ``target.orbit``."""
+    """A planet-kind stage whose ``run`` switches to the exoplanet version for experiments
+    with ``target.orbit`` (``exo_sections`` then make its cache fields)."""
 
     base: Stage = None
-    exo_run: object = None
     exo_sections: tuple = ()
 
     def fields(self, exp):
@@ -100,7 +100,7 @@ def _exoplanet_stage(name, sections):
             return (fn if is_exoplanet(ctx.exp) else base.run)(ctx, out)
 
         STAGES[(KIND, name)] = _Switch(base.name, base.version, base.upstream, base.sections,
-                                       run, base=base, exo_run=fn, exo_sections=tuple(sections))
+                                       run, base=base, exo_sections=tuple(sections))
         return fn
     return register
 

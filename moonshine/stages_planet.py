@@ -687,6 +687,11 @@ def planet_report_stage(ctx, out):
     S.publish(ctx.results_dir, build)
 
 
+def main_band(bands):
+    """Index of the band the figures and the identifiability use: V if present."""
+    return bands.index("V") if "V" in bands else 0
+
+
 def identifiability(grid, ob, runs, rows_of, diags, bands, transfer_rows):
     """Resolution matrix of the run with the most observations in the main band (V if
     present), its rows weighted by ``1 / sigma`` as the reconstruction weighted them, at
@@ -697,7 +702,7 @@ def identifiability(grid, ob, runs, rows_of, diags, bands, transfer_rows):
 
     if grid.n_pix > MAX_PIXELS:
         return None
-    main = bands.index("V") if "V" in bands else 0
+    main = main_band(bands)
     picked = []
     for r, (s, k, _) in enumerate(runs):
         y, sig = run_data(ob, s, k, rows_of[s])
@@ -730,7 +735,7 @@ def _figures(folder, exp, grid, eph, tr, ob, x_true, x_hat_r, x_std_r, runs, res
 
     single = results if single is None else single
     bands = list(exp.scene.bands)
-    main = bands.index("V") if "V" in bands else 0
+    main = main_band(bands)
     band = bands[main]
     vmax = float(np.percentile(x_true[main], 99.5)) or 1.0
     labels = [_run_label(d) for _, _, d in runs]

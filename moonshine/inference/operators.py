@@ -414,10 +414,6 @@ class GramOperator:
 
     __matmul__ = matmat
 
-    def as_linear_operator(self):
-        return spl.LinearOperator(self.shape, matvec=self.matmat, matmat=self.matmat,
-                                  rmatvec=self.matmat, dtype=float)
-
     def nystrom(self, rank=DEFAULT_RANK, seed=0):
         """Randomized Nystrom factor ``(U, lam)``, ``A^T C0^-1 A ~ U diag(lam) U^T``.
 
@@ -723,12 +719,7 @@ def probe_vectors(colors, seed=0):
     s = np.random.default_rng(seed).choice([-1.0, 1.0], n)
     V = np.zeros((n, int(colors.max()) + 1))
     V[np.arange(n), colors] = s
-    return V, s
-
-
-def probed_diagonal(V, colors, signs, T):
-    """``diag(B)`` estimated from ``T = B V``: ``s_i T[i, colour(i)]``."""
-    return signs * T[np.arange(len(colors)), colors]
+    return V
 
 
 # --- Gaussian prior ----------------------------------------------------------------------
@@ -793,7 +784,7 @@ def gaussian_posterior_cg(ne, Q, strength="auto", *, ridge=DEFAULT_RIDGE, std=Tr
         return X, prec, info
 
     if auto:
-        V, _ = probe_vectors(probing_colors(Q, probe_distance), seed)
+        V = probe_vectors(probing_colors(Q, probe_distance), seed)
         B = np.column_stack([ne.Aty, V])
         tol = np.r_[np.full(nb, rtol), np.full(V.shape[1], probe_rtol)]
         X = None
