@@ -39,10 +39,7 @@ if "--blas-threads" in sys.argv:  # must be set before numpy loads OpenBLAS
 import h5py  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy.linalg as sl  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from common import Peak  # noqa: E402
+from common import Peak  # noqa: E402  (also puts the repository on sys.path)
 
 from moonshine.grids import LatLonGrid  # noqa: E402
 from moonshine.inference import (  # noqa: E402
@@ -57,6 +54,7 @@ from moonshine.inference import (  # noqa: E402
 )
 from moonshine.inference.priors import irls_weights  # noqa: E402
 from moonshine.metrics import psnr_db  # noqa: E402
+from tests.geometry import _rot_z  # noqa: E402
 
 N_BINS, ROWS_PER_BIN = 235, 81
 MB = 2.0**20
@@ -77,19 +75,12 @@ class Section(Peak):
               flush=True)
 
 
-def rotation_z(angle):
-    c, s = np.cos(angle), np.sin(angle)
-    R = np.zeros(angle.shape + (3, 3))
-    R[..., 0, 0], R[..., 0, 1], R[..., 1, 0], R[..., 1, 1], R[..., 2, 2] = c, -s, s, c, 1
-    return R
-
-
 def make_rows(grid, rng):
     """All rows: per bin a random sun and view direction, turning 0.75 deg per row."""
     sun, view = rng.normal(size=(2, N_BINS, 3))
     sun /= np.linalg.norm(sun, axis=-1, keepdims=True)
     view /= np.linalg.norm(view, axis=-1, keepdims=True)
-    spin = rotation_z(np.radians(0.75) * np.arange(ROWS_PER_BIN))  # body turns under both
+    spin = _rot_z(np.radians(0.75) * np.arange(ROWS_PER_BIN))  # body turns under both
     N = grid.normals
     A = np.empty((N_BINS * ROWS_PER_BIN, grid.n_pix))
     for i in range(N_BINS):

@@ -4,26 +4,12 @@ import resource
 import sys
 import time
 import tracemalloc
-from contextlib import contextmanager
 from pathlib import Path
 
 #: The repository, on sys.path so that the benches share the tests' synthetic geometries.
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
-
-
-@contextmanager
-def timed(label, results):
-    """Record wall seconds and the peak of Python-visible allocations under ``label``."""
-    tracemalloc.start()
-    t0 = time.perf_counter()
-    try:
-        yield
-    finally:
-        results[label] = {"seconds": time.perf_counter() - t0,
-                          "peak_mb": tracemalloc.get_traced_memory()[1] / 2**20}
-        tracemalloc.stop()
 
 
 class Peak:

@@ -114,11 +114,14 @@ def _windowed(submit, iterable, window, result, cancel):
             if len(pending) >= window:
                 break
         while pending:
-            head = pending.popleft()
-            for item in items:  # refill before blocking, so workers stay busy
+            done = result(pending[0])
+            pending.popleft()
+            # Refill once the head is done (never more than ``window`` in flight) and before
+            # handing it over, so the workers stay busy while the consumer works.
+            for item in items:
                 pending.append(submit(item))
                 break
-            yield result(head)
+            yield done
     finally:
         for f in pending:  # the consumer stopped early or a task failed
             cancel(f)

@@ -7,20 +7,16 @@ checked against ``earthshine_matrix`` computed in one call in this process.
 """
 
 import os
+import threading
+import time
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+import h5py
+import numpy as np
+import pytest
 
-import threading  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import h5py  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-
-from moonshine import ephemeris, observability  # noqa: E402
-from moonshine.config import load, time_offsets  # noqa: E402
-from moonshine.executor import (  # noqa: E402
+from moonshine import ephemeris, observability
+from moonshine.config import load, time_offsets
+from moonshine.executor import (
     GEOMETRY_KEYS,
     EarthshineKernel,
     LocalExecutor,
@@ -29,7 +25,7 @@ from moonshine.executor import (  # noqa: E402
     transfer_rows,
     worker_pids,
 )
-from moonshine.inference import (  # noqa: E402
+from moonshine.inference import (
     accumulate,
     covariance_factor,
     exponential_covariance,
@@ -37,10 +33,10 @@ from moonshine.inference import (  # noqa: E402
     marginal_normal_equations,
     row_chunks,
 )
-from moonshine.inference import operators as op  # noqa: E402
-from moonshine.transport import earthshine as es  # noqa: E402
+from moonshine.inference import operators as op
+from moonshine.transport import earthshine as es
 
-ROOT = Path(__file__).resolve().parents[1]
+from .conftest import ROOT
 
 
 def test_parse_spec():
@@ -66,13 +62,13 @@ def test_local_map_keeps_order_and_bounds_tasks_in_flight():
             live[0] -= 1
         return i * i
 
-    ex = LocalExecutor(threads=3)
+    ex = LocalExecutor(threads=8)  # more threads than the window: the window must bound it
     try:
-        out = list(ex.map(task, range(20), window=4, delay=0.002))
+        out = list(ex.map(task, range(20), window=4, delay=0.02))
     finally:
         ex.close()
     assert out == [i * i for i in range(20)]
-    assert peak[0] <= 4
+    assert 1 < peak[0] <= 4
     assert list(LocalExecutor().map(task, range(5), delay=0.0)) == [0, 1, 4, 9, 16]
 
 

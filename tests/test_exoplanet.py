@@ -215,26 +215,20 @@ def _config(tmp_path, name, known=True):
     return path
 
 
-class _Bar:
-    def update(self, n=1):
-        pass
-
-    def close(self):
-        pass
-
 
 def test_exoplanet_pipeline_known_spin(tmp_path):
     """The stages run end to end; the light curve equals the library's for the configured
     orbit, spin and star (twice the Sun's luminosity doubles the flux)."""
     exp = load(_config(tmp_path, "exo-known"))
     recs = {r["name"]: r["path"] for r in run(exp, tmp_path / "cache",
-                                              progress=lambda *a, **k: _Bar())}
+                                              )}
     import h5py
+
+    from moonshine.stages_exo import _jd_tt
 
     with h5py.File(recs["transfer"]) as tr, h5py.File(recs["observe"]) as ob:
         jd = tr["row_jd_tt"][:]
-        o = X.Orbit(period_days=365.256, periastron_jd=float(
-            __import__("moonshine.stages_exo", fromlist=["x"])._jd_tt("2010-01-03T00:09:00Z")),
+        o = X.Orbit(period_days=365.256, periastron_jd=float(_jd_tt("2010-01-03T00:09:00Z")),
             eccentricity=0.0167, inclination_deg=60, periastron_deg=102.9)
         A = X.transfer_matrix(jd, o, X.Spin(23.9345, jd[0], 23.44, 30.0), LatLonGrid(24, 12),
                               6371.0, LAMBERT)
@@ -250,7 +244,7 @@ def test_exoplanet_pipeline_blind_spin(tmp_path):
     """Blind mode runs end to end and writes its fit and figures; 20 days of data on a
     very coarse search still find the period to 1%."""
     exp = load(_config(tmp_path, "exo-blind", known=False))
-    run(exp, tmp_path / "cache", progress=lambda *a, **k: _Bar())
+    run(exp, tmp_path / "cache")
     folder = tmp_path / "results" / "exo-blind"
     m = json.loads((folder / "metrics.json").read_text())
     assert abs(m["spin_fit"]["period_error_percent"]) < 1.0

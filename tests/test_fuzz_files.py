@@ -6,6 +6,8 @@ garbage PNG/HDF5, wrong shapes, NaN) either load or raise the loader's own one-l
 error (``PhotometryError`` / ``DataError``) naming the file; nothing else escapes.
 """
 
+import os
+
 import h5py
 import numpy as np
 import pytest
@@ -20,7 +22,9 @@ from .conftest import ROOT
 
 EXAMPLE = (ROOT / "data_small" / "photometry-example.csv").read_text()
 LINES = EXAMPLE.splitlines()
-FUZZ = settings(max_examples=150, deadline=None, derandomize=True,
+# ``make fuzz`` raises the case count (MOONSHINE_FUZZ_CASES, as tests/test_fuzz.py).
+FUZZ = settings(max_examples=max(150, int(os.environ.get("MOONSHINE_FUZZ_CASES", "0")) // 2),
+                deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.function_scoped_fixture])
 
 FIELD_VALUES = st.sampled_from(["nan", "-1", "0", "", "1e999", "2099-01-01T00:00:00Z", "x",

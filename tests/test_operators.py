@@ -5,19 +5,15 @@ moonshine.inference.gaussian / sparse / marginal (Cholesky), an independent code
 or with closed forms (dense inverses, exact graph distances).
 """
 
-import os
+import h5py
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import scipy.sparse.linalg as spl
+from scipy.sparse.csgraph import shortest_path
 
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-
-import h5py  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-import scipy.sparse as sp  # noqa: E402
-import scipy.sparse.linalg as spl  # noqa: E402
-from scipy.sparse.csgraph import shortest_path  # noqa: E402
-
-from moonshine.grids import LatLonGrid, unit_vectors  # noqa: E402
-from moonshine.inference import (  # noqa: E402
+from moonshine.grids import LatLonGrid, unit_vectors
+from moonshine.inference import (
     accumulate,
     choose_strength,
     covariance_factor,
@@ -28,7 +24,7 @@ from moonshine.inference import (  # noqa: E402
     row_chunks,
     sparse_map,
 )
-from moonshine.inference import operators as op  # noqa: E402
+from moonshine.inference import operators as op
 
 
 def lambert_problem(n_lon=24, n_lat=12, n_rows=480, psnr_db=60.0, seed=0):

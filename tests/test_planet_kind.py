@@ -19,14 +19,6 @@ from .conftest import run_cli
 from .test_ephemeris import _formula_angles_mars as formula_angles_mars
 
 
-class _Bar:
-    def update(self, n=1):
-        pass
-
-    def close(self):
-        pass
-
-
 def make_config(tmp_path, name="planet-test", **sections):
     cfg = {
         "name": name, "kind": "planet", "observer": {"site": "geocenter"},
@@ -47,7 +39,7 @@ def make_config(tmp_path, name="planet-test", **sections):
 
 
 def run_to(path, tmp_path, until="transfer"):
-    recs = run(load(path), tmp_path / "cache", until=until, progress=lambda *a, **k: _Bar())
+    recs = run(load(path), tmp_path / "cache", until=until)
     return {r["name"]: r["path"] for r in recs}
 
 
@@ -291,7 +283,7 @@ def test_realizations_report_the_mean_and_spread_of_repeats(tmp_path):
     three = make_config(tmp_path, name="planet-three", noise={"psnr_db": 50, "seed": 1,
                                                               "realizations": 3}, **common)
     for path in (one, three):
-        run(load(path), tmp_path / "cache", progress=lambda *a, **k: _Bar())
+        run(load(path), tmp_path / "cache")
     m1 = json.loads((tmp_path / "results" / "planet-one" / "metrics.json").read_text())
     m3 = json.loads((tmp_path / "results" / "planet-three" / "metrics.json").read_text())
     assert "realizations" not in m1 and m3["realizations"] == 3

@@ -222,13 +222,6 @@ def test_rows_with_sub_samples_converge_to_the_earthshine_value(fig3_instant):
     assert A[0].sum() < 0.5 * A[39].sum()  # the limb element: half sky, Earth half set
 
 
-class _Bar:
-    def update(self, n=1):
-        pass
-
-    def close(self):
-        pass
-
 
 def test_transfer_stage_contract(tmp_path):
     from moonshine.config import Experiment
@@ -242,7 +235,7 @@ def test_transfer_stage_contract(tmp_path):
                    "sample_points": {"lines": 5, "points": 8, "resolution_arcsec": 0.07,
                                      "subsamples": 2}},
         "scene": {"bands": ["gray"]}, "output": {"dir": str(tmp_path / "out")}})
-    recs = run(exp, tmp_path / "cache", until="transfer", progress=lambda *a, **k: _Bar())
+    recs = run(exp, tmp_path / "cache", until="transfer")
     import h5py
 
     with h5py.File(recs[-1]["path"], "r") as f:
@@ -276,7 +269,7 @@ def test_small_rim_experiment_end_to_end(tmp_path):
                                          "subsamples": 2}},
             "scene": {"bands": ["r", "g", "b"]}, "noise": {"psnr_db": [40, 80]},
             "output": {"dir": str(out)}})
-        run(exp, tmp_path / "cache", progress=lambda *a, **k: _Bar())
+        run(exp, tmp_path / "cache")
         met = json.loads((out / "metrics.json").read_text())
         assert [r["noise_psnr_db"] for r in met["runs"]] == [40.0, 80.0]
         assert met["n_observations"] == 135
@@ -306,7 +299,7 @@ def test_realizations_average_independent_noise_draws(tmp_path):
 
     for name, noise in (("one", {"psnr_db": [40, 80]}),
                         ("three", {"psnr_db": [40, 80], "realizations": 3})):
-        run(experiment(name, noise), tmp_path / "cache", progress=lambda *a, **k: _Bar())
+        run(experiment(name, noise), tmp_path / "cache")
     m1 = json.loads((tmp_path / "one" / "metrics.json").read_text())
     m3 = json.loads((tmp_path / "three" / "metrics.json").read_text())
     assert "realizations" not in m1 and m3["realizations"] == 3
