@@ -75,14 +75,20 @@ def resolution(ne, Q, strength, grid=None, pixels=None, ridge=None):
     strength = float(strength)
     alpha = strength * strength_scale(ne, Q)
     Qp, _ = prior_precision(Q, ridge)
-    M = ne.AtA + alpha * Qp
-    cho = sl.cho_factor(M, lower=True, check_finite=False)
-    R = sl.cho_solve(cho, ne.AtA, check_finite=False)
+    return {**resolution_of(ne.AtA, alpha * Qp, grid, pixels), "strength": strength,
+            "alpha": float(alpha)}
+
+
+def resolution_of(AtA, P, grid=None, pixels=None):
+    """``R = (AtA + P)^-1 AtA`` for a prior precision ``P``, summarized as
+    :func:`resolution` does (without its strength)."""
+    cho = sl.cho_factor(AtA + P, lower=True, check_finite=False)
+    R = sl.cho_solve(cho, AtA, check_finite=False)
     if pixels is None:
         pixels = nearest_pixels(grid, DEFAULT_POINTS_DEG) if grid is not None else []
     pixels = np.asarray(pixels, np.int64)
     out = {"diag": np.diag(R).copy(), "psf": R[:, pixels].T.copy(), "pixels": pixels,
-           "dof": float(np.trace(R)), "strength": strength, "alpha": float(alpha)}
+           "dof": float(np.trace(R))}
     if grid is not None:
         out.update(_spreads(grid, out["psf"], pixels))
     return out
@@ -128,7 +134,9 @@ def summary(res, grid=None):
     (diagonal > 0.5) and, per point-spread pixel, its position, diagonal and spread."""
     d = res["diag"]
     out = {"mean_diag": float(np.mean(d)), "dof": res["dof"],
-           "n_resolved_half": int(np.sum(d > 0.5)), "strength": res["strength"]}
+           "n_resolved_half": int(np.sum(d > 0.5))}
+    if "strength" in res:
+        out["strength"] = res["strength"]
     if grid is not None and len(res["pixels"]):
         lat, lon = np.degrees(grid.lat_rad), np.degrees(grid.lon_rad)
         out["points"] = [{"lat_deg": float(lat[p]), "lon_deg": float(lon[p]),

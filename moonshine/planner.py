@@ -259,11 +259,6 @@ def candidates_experiment(exp):
     return exp
 
 
-def _uniform(n, k):
-    """``k`` of ``n`` evenly spread: the centres of ``k`` equal shares (as the planet kind)."""
-    return np.floor((np.arange(k) + 0.5) * n / k).astype(np.int64)
-
-
 def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
     """Plan an experiment's campaign; write ``results/<name>/``; return the metrics dict.
 
@@ -276,8 +271,10 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
 
     from . import stages as S
     from .config import Plan
+    from .identifiability import summary
     from .inference.priors import gaussian_precision
     from .pipeline import results_dir, run, silent
+    from .stages_planet import evenly_spread
 
     cfg = exp.plan or Plan()
     budget = budget if budget is not None else cfg.budget
@@ -322,7 +319,7 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
         units = np.sort(np.asarray(units))
         return np.concatenate([blocks[u] for u in units]) if nights else units
 
-    pilot = rows_of(_uniform(n_units, budget))
+    pilot = rows_of(evenly_spread(n_units, budget))
     # The pilot observes the uniform design's times with a noise stream of its own
     # ([seed, v] are the compared designs' draws).
     pilot_noise = np.random.default_rng([exp.noise.seed, 2**31]).standard_normal(len(pilot))
@@ -344,7 +341,7 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
     variants = [("planned", design.chosen, None)]
     variants += [("random", rng.choice(n_units, budget, replace=False), cfg.seed + i)
                  for i in range(cfg.random_draws)]
-    variants.append(("uniform", _uniform(n_units, budget), None))
+    variants.append(("uniform", evenly_spread(n_units, budget), None))
     coverage_all = A.sum(axis=0)
     runs, maps = [], {}
     for v, (name, units, seed) in enumerate(variants):
@@ -386,7 +383,7 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
                "random_mean": {k: float(np.mean([r[k] for r in random_runs]))
                                for k in ("mean_posterior_std", "psnr_db")},
                "runs": runs, "seconds": seconds,
-               "identifiability": _summary(res, grid),
+               "identifiability": summary(res, grid),
                "package_version": __import__("moonshine").__version__}
 
     def build(tmp):
@@ -423,24 +420,10 @@ def _sites(eph, time_index):
 
 def _resolution(rows, sigma, grid, lam, Qp):
     """Resolution of the planned set under the planning prior (identifiability)."""
-    from .identifiability import DEFAULT_POINTS_DEG, _spreads, nearest_pixels
+    from .identifiability import resolution_of
 
     Aw = rows / sigma
-    AtA = Aw.T @ Aw
-    R = sl.cho_solve(sl.cho_factor(AtA + lam * Qp, lower=True), AtA)
-    pix = nearest_pixels(grid, DEFAULT_POINTS_DEG)
-
-    return {"diag": np.diag(R).copy(), "psf": R[:, pix].T.copy(), "pixels": pix,
-            "dof": float(np.trace(R)), "strength": None, "alpha": None,
-            **_spreads(grid, R[:, pix].T, pix)}
-
-
-def _summary(res, grid):
-    from .identifiability import summary
-
-    out = summary(res, grid)
-    out.pop("strength", None)
-    return out
+    return resolution_of(Aw.T @ Aw, lam * Qp, grid)
 
 
 def comparison_table(runs):

@@ -171,6 +171,11 @@ def planet_ephemeris_stage(ctx, out):
 
 # --- transfer ----------------------------------------------------------------------------
 
+def evenly_spread(n, k):
+    """``k`` of ``n`` indices evenly spread: the centres of ``k`` equal shares."""
+    return np.floor((np.arange(k) + 0.5) * n / k).astype(np.int64)
+
+
 def select_times(n_plausible, sampling, realization=0):
     """Indices (sorted) into the plausible times chosen by one ``target.sampling`` entry.
 
@@ -188,7 +193,7 @@ def select_times(n_plausible, sampling, realization=0):
                          "plausible times (lengthen the span, shorten time.step or relax "
                          "the observability limits)")
     if sampling.kind == "uniform":
-        return np.floor((np.arange(n) + 0.5) * n_plausible / n).astype(np.int64)
+        return evenly_spread(n_plausible, n)
     rng = np.random.default_rng(sampling.seed if realization == 0
                                 else [sampling.seed, realization])
     perm = rng.permutation(n_plausible)

@@ -12,6 +12,7 @@ import yaml
 from moonshine import planner as PL
 from moonshine.grids import LatLonGrid
 from moonshine.inference.priors import gaussian_precision
+from moonshine.stages_planet import evenly_spread
 
 from .conftest import run_cli
 
@@ -115,7 +116,7 @@ def test_greedy_beats_random_and_uniform_on_its_criterion():
     k = 12
     d = PL.greedy_times(A, s, P0, k)
     rng = np.random.default_rng(1)
-    others = [rng.choice(300, k, replace=False) for _ in range(20)] + [PL._uniform(300, k)]
+    others = [rng.choice(300, k, replace=False) for _ in range(20)] + [evenly_spread(300, k)]
     assert d.trace[-1] < min(np.trace(_cov(A, s, P0, r)) for r in others)
 
 
