@@ -535,19 +535,16 @@ def reconstruct_stage(ctx, out):
         for info, var in zip(infos, cloud_var, strict=True):
             info["iid_extra_sigma"] = np.sqrt(var).tolist()
         out.attrs["sigma_t"] = json.dumps(_json_safe(infos))
-    for v in variants:
-        if v in results:
-            continue
-        if v == "iid":
-            results[v] = _solve_levels(tr["A"], y_levels, np.sqrt(sigma_levels**2 + cloud_var),
-                                       grid, rec, bar, ctx.executor)
-        elif v == "baseline":
-            results[v] = _solve_levels(tr["A"], ob["y_mean_levels"][:],
-                                       ob["sigma_mean_levels"][:], grid, rec, bar,
-                                       ctx.executor)
-        else:
-            results[v] = _solve_levels(tr["A"], y_levels, sigma_levels, grid, rec, bar,
-                                       ctx.executor)
+        # The i.i.d. and baseline variants share one pass over A: white noise, one Gram.
+        x, s, d = _solve_levels(
+            tr["A"], np.concatenate([y_levels, ob["y_mean_levels"][:]]),
+            np.concatenate([np.sqrt(sigma_levels**2 + cloud_var), ob["sigma_mean_levels"][:]]),
+            grid, rec, bar, ctx.executor)
+        results["iid"] = x[:n_levels], s[:n_levels], d[:n_levels]
+        results["baseline"] = x[n_levels:], s[n_levels:], d[n_levels:]
+    else:
+        results["plain"] = _solve_levels(tr["A"], y_levels, sigma_levels, grid, rec, bar,
+                                         ctx.executor)
     bar.close()
     x_hat, x_std, diags = results[variants[0]]
     out["x_hat"] = x_hat[0]
