@@ -25,7 +25,6 @@ when it is present:
 """
 
 import json
-import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -289,48 +288,63 @@ def _write_fit(out, fit, y_fit):
 
 @_exoplanet_stage("report", sections=("output", "target"))
 def exo_report_stage(ctx, out):
-    base = STAGES[(KIND, "report")].base
-    base.run(ctx, None)
-    exp = ctx.exp
-    folder = ctx.results_dir
-    eph, tr, rc = (ctx.inputs[n] for n in ("ephemeris", "transfer", "reconstruct"))
-    metrics = json.loads((folder / "metrics.json").read_text())
-    grid = exp.grid.build()
-    spin_true = json.loads(eph.attrs["spin"])
-    extra = {"orbit": json.loads(eph.attrs["orbit"]), "spin_true": spin_true}
-    if "spin_fits" in rc.attrs:
-        fits = json.loads(rc.attrs["spin_fits"])
-        f0 = fits[0]
-        extra["spin_fit"] = {
-            **f0, "period_error_percent": 100.0 * (f0["period_h"] / spin_true["period_h"] - 1),
-            "obliquity_error_deg": f0["obliquity_deg"] - spin_true["obliquity_deg"],
-            "azimuth_error_deg": (f0["azimuth_deg"] - spin_true["azimuth_deg"] + 180) % 360
-            - 180}
-        if len(fits) > 1:
-            extra["spin_fits"] = fits
+    """The planet report, staged inside this one's folder, plus the orbit, the spin fit
+    and (blind) the identifiability at the fitted spin: one atomic publish."""
+    import shutil
+    from dataclasses import replace
+
     from .identifiability import resolution_figure
 
-    ident = None
-    if "spin_fits" in rc.attrs:  # the planet report leaves it: A must be at the fitted spin
-        ident = P.identifiability(grid, ctx.inputs["observe"], P.runs_of(tr, ctx.inputs[
-            "observe"]), P.sampling_rows(tr), json.loads(rc.attrs["diagnostics"]),
-            list(exp.scene.bands), _fitted_transfer(exp, tr, rc))
-    if ident is not None:
-        extra["identifiability"] = {**ident[1], "spin": "fitted"}
-    if exp.output.figures:
-        figs = folder / "figures"
-        figs.mkdir(exist_ok=True)
-        _orbit_figure(figs / "orbit.png", eph, tr)
+    base = STAGES[(KIND, "report")].base
+    exp = ctx.exp
+    eph, tr, rc = (ctx.inputs[n] for n in ("ephemeris", "transfer", "reconstruct"))
+    grid = exp.grid.build()
+
+    def build(tmp):
+        staging = tmp / "planet"
+        base.run(replace(ctx, results_dir=staging), None)
+        for item in staging.iterdir():
+            if item.name == "figures":
+                for fig in item.iterdir():
+                    fig.rename(tmp / "figures" / fig.name)
+            elif item.name != "metrics.json":
+                item.rename(tmp / item.name)
+        metrics = json.loads((staging / "metrics.json").read_text())
+        shutil.rmtree(staging)
+        spin_true = json.loads(eph.attrs["spin"])
+        metrics.update(orbit=json.loads(eph.attrs["orbit"]), spin_true=spin_true)
+        ident = None
+        if "spin_fits" in rc.attrs:
+            fits = json.loads(rc.attrs["spin_fits"])
+            f0 = fits[0]
+            metrics["spin_fit"] = {
+                **f0, "period_error_percent": 100.0 * (f0["period_h"] / spin_true["period_h"]
+                                                       - 1),
+                "obliquity_error_deg": f0["obliquity_deg"] - spin_true["obliquity_deg"],
+                "azimuth_error_deg": (f0["azimuth_deg"] - spin_true["azimuth_deg"] + 180)
+                % 360 - 180}
+            if len(fits) > 1:
+                metrics["spin_fits"] = fits
+            # The planet report left it out: A must be at the fitted spin.
+            ob = ctx.inputs["observe"]
+            ident = P.identifiability(grid, ob, P.runs_of(tr, ob), P.sampling_rows(tr),
+                                      json.loads(rc.attrs["diagnostics"]),
+                                      list(exp.scene.bands), _fitted_transfer(exp, tr, rc))
         if ident is not None:
-            resolution_figure(figs / "resolution.png", grid, ident[0],
-                              title="at the fitted spin: ")
-        if "periodogram_power" in rc:
-            _spin_figure(figs / "spin_fit.png", rc, extra["spin_fit"], spin_true)
-            _fit_light_curve(figs / "light_curve_fit.png", eph, tr, ctx.inputs["observe"], rc)
-    metrics.update(S._json_safe(extra))
-    tmp = folder / ".metrics.json.tmp"
-    tmp.write_text(json.dumps(S._json_safe(metrics), indent=2))
-    os.replace(tmp, folder / "metrics.json")
+            metrics["identifiability"] = {**ident[1], "spin": "fitted"}
+        if exp.output.figures:
+            figs = tmp / "figures"
+            _orbit_figure(figs / "orbit.png", eph, tr)
+            if ident is not None:
+                resolution_figure(figs / "resolution.png", grid, ident[0],
+                                  title="at the fitted spin: ")
+            if "periodogram_power" in rc:
+                _spin_figure(figs / "spin_fit.png", rc, metrics["spin_fit"], spin_true)
+                _fit_light_curve(figs / "light_curve_fit.png", eph, tr, ctx.inputs["observe"],
+                                 rc)
+        return metrics
+
+    S.publish(ctx.results_dir, build)
 
 
 def _fitted_transfer(exp, tr, rc):
