@@ -835,19 +835,13 @@ def gaussian_posterior_cg(ne, Q, strength="auto", *, ridge=DEFAULT_RIDGE, std=Tr
 class _BandIRLSCG(_BandIRLS):
     """MM-IRLS for one band with CG steps: ``sparse._BandIRLS`` with a streamed ``A^T A``.
 
-    Its own ``__init__``, ``chi2`` and ``step``; the objective, misfit and iteration are
+    Its own ``chi2`` and ``step``; the set-up, objective, misfit and iteration are
     inherited.
     """
 
     def __init__(self, ne, b, D, w, p, eps, r, x_ref, rank, rtol, maxiter, seed):
-        self.ne, self.b, self.D, self.w = ne, b, D, w
-        self.p, self.eps, self.r = p, eps, r
+        super().__init__(ne, b, D, w, p, eps, r, x_ref)
         self.rank, self.rtol, self.maxiter, self.seed = rank, rtol, maxiter, seed
-        self.x_ref = np.array(x_ref, float)
-        self.Hx_ref = ne.AtA @ self.x_ref
-        self.chi2_ref = float(ne.yty[b] - 2.0 * self.x_ref @ ne.Aty[:, b]
-                              + self.x_ref @ self.Hx_ref)
-        self.g_ref = ne.Aty[:, b] - self.Hx_ref
         self._last = (self.x_ref.copy(), np.zeros_like(self.x_ref))
         self.cg_iterations = []
 

@@ -137,8 +137,10 @@ class _BandIRLS:
         # (~1e-16 y^T y) then offsets every recorded objective alike, so their
         # differences (the monotone decrease) stay exact to rounding of their own size.
         self.x_ref = np.array(x_ref, float)
-        self.chi2_ref = ne.chi2(self.x_ref, b)
-        self.g_ref = ne.Aty[:, b] - ne.AtA @ self.x_ref
+        self.Hx_ref = ne.AtA @ self.x_ref  # one product for both
+        self.chi2_ref = float(ne.yty[b] - 2.0 * self.x_ref @ ne.Aty[:, b]
+                              + self.x_ref @ self.Hx_ref)
+        self.g_ref = ne.Aty[:, b] - self.Hx_ref
 
     def chi2(self, x):
         d = x - self.x_ref
