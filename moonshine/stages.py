@@ -304,25 +304,25 @@ def solve(ne, grid, rec):
     from .inference.sparse import sparse_map
 
     D, w = grid.differences()
-    if isinstance(ne, op.StreamedNormalEquations):  # the matrix-free path (CG)
-        g = op.gaussian_posterior_cg(ne, gaussian_precision(D, w), rec.strength)
+    Q = gaussian_precision(D, w)
+    streamed = isinstance(ne, op.StreamedNormalEquations)  # the matrix-free path (CG)
+    if streamed:
+        g = op.gaussian_posterior_cg(ne, Q, rec.strength)
         diag = {"gaussian_strength": g.strength, "solver": "matrix-free CG",
                 "strength_method": "evidence fixed point (stochastic trace)"}
-        if rec.prior == "gaussian":
-            return g.mean, g.std, {**diag, "strength": g.strength}
-        # On this path the sparse `auto` strength is the discrepancy principle.
-        sm = op.sparse_map_cg(ne, D, w, rec.strength, p=rec.exponent, gaussian=g, tol=rec.tol,
-                              max_iter=rec.max_iter)
-        return sm.x, g.std, {**diag, "strength": sm.strength,
-                             "iterations": sm.iterations.tolist()}
-    g = gaussian_posterior(ne, gaussian_precision(D, w), rec.strength)
-    diag = {"gaussian_strength": g.strength,
-            "strength_method": "type-II maximum likelihood (evidence)"
-            if rec.strength == "auto" else "fixed"}
+    else:
+        g = gaussian_posterior(ne, Q, rec.strength)
+        diag = {"gaussian_strength": g.strength,
+                "strength_method": "type-II maximum likelihood (evidence)"
+                if rec.strength == "auto" else "fixed"}
     if rec.prior == "gaussian":
         return g.mean, g.std, {**diag, "strength": g.strength}
-    sm = sparse_map(ne, D, w, rec.strength, p=rec.exponent, gaussian=g, tol=rec.tol,
-                    max_iter=rec.max_iter, auto_rule=rec.sparse_auto)
+    # The matrix-free path keeps the discrepancy principle for `auto` (its results in
+    # the README were measured so); the dense path follows reconstruction.sparse_auto.
+    rule = "discrepancy" if streamed else rec.sparse_auto
+    sm = (op.sparse_map_cg if streamed else sparse_map)(
+        ne, D, w, rec.strength, p=rec.exponent, gaussian=g, tol=rec.tol,
+        max_iter=rec.max_iter, auto_rule=rule)
     diag.update(strength=sm.strength, iterations=sm.iterations.tolist(),
                 converged=sm.converged.tolist(), objective=[list(map(float, j))
                                                             for j in sm.objective])
@@ -332,7 +332,7 @@ def solve(ne, grid, rec):
                        "at the Gaussian solution",
             "variance": "sparse prior with the evidence-optimal Gaussian prior's variance "
                         "per difference",
-            "discrepancy": "discrepancy principle (chi2 = n_obs), per band"}[rec.sparse_auto]
+            "discrepancy": "discrepancy principle (chi2 = n_obs), per band"}[rule]
     return sm.x, g.std, diag
 
 

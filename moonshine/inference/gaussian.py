@@ -174,7 +174,7 @@ def prior_precision(Q, ridge=DEFAULT_RIDGE):
 def strength_scale(ne, Q):
     """``trace(AtA) / trace(Q)``: converts a dimensionless strength to ``alpha``."""
     tq = float(Q.diagonal().sum())
-    ta = float(np.trace(ne.AtA))
+    ta = float(ne.AtA.diagonal().sum())  # an array or a streamed operator
     return ta / tq if ta > 0 else 1.0
 
 

@@ -81,7 +81,7 @@ import scipy.sparse.linalg as spl
 from ..executor import LocalExecutor
 from .gaussian import DEFAULT_RIDGE, GaussianPosterior, NormalEquations, _as_bands
 from .priors import DEFAULT_EXPONENT, gaussian_precision, irls_weights
-from .sparse import DEFAULT_EPS_REL, SparseMAP, _BandIRLS, discrepancy_beta, matched_strength
+from .sparse import DEFAULT_EPS_REL, SparseMAP, _BandIRLS, _ridge, band_maps
 
 #: Memory budget of the normal-equation path, bytes (one n_pix x n_pix float64 matrix).
 DEFAULT_MEMORY_BUDGET = 4e9
@@ -882,44 +882,20 @@ class CGSparseMAP(SparseMAP):
 def sparse_map_cg(ne, D, w, strength="auto", *, p=DEFAULT_EXPONENT, eps=None,
                   eps_rel=DEFAULT_EPS_REL, gaussian=None, gaussian_strength="auto",
                   ridge=DEFAULT_RIDGE, tol=1e-6, max_iter=100, search_iter=10,
-                  rank=DEFAULT_RANK, rtol=1e-8, maxiter=DEFAULT_MAXITER, seed=0):
+                  auto_rule="discrepancy", rank=DEFAULT_RANK, rtol=1e-8,
+                  maxiter=DEFAULT_MAXITER, seed=0):
     """:func:`.sparse.sparse_map` on :class:`StreamedNormalEquations` (same arguments and
     result, plus ``rank``, ``rtol``, ``maxiter`` of the inner CG solves)."""
     Q = gaussian_precision(D, w)
     if gaussian is None:
         gaussian = gaussian_posterior_cg(ne, Q, gaussian_strength, ridge=ridge, std=False,
                                          rank=rank, seed=seed)
-    x0 = gaussian.mean
-    if eps is None:
-        ptp = np.ptp(x0, axis=1)
-        eps = eps_rel * np.where(ptp > 0, ptp, np.maximum(np.max(np.abs(x0), axis=1), 1.0))
-    eps = np.broadcast_to(np.asarray(eps, float), (ne.n_bands,)).copy()
-    scale = float(ne.AtA.diagonal().sum()) / float(Q.diagonal().sum())
-    r = ridge * float(Q.diagonal().mean())
-    auto = isinstance(strength, str)
-    if auto and strength != "auto":
-        raise ValueError(f"strength must be 'auto' or a number, got {strength!r}")
+    r = _ridge(D, w, ridge)
     products0 = ne.AtA.passes
-    out = {k: [] for k in ("x", "beta", "J", "k", "conv", "search", "cg")}
-    for b in range(ne.n_bands):
-        irls = _BandIRLSCG(ne, b, D, w, p, eps[b], r, x0[b], rank, rtol, maxiter, seed)
-        start, history = x0[b], []
-        if auto:
-            beta = matched_strength(D, w, x0[b], gaussian.alpha, p, eps[b])
-            found, history, start = discrepancy_beta(irls, x0[b], beta, ne.n_obs, search_iter)
-            if found is None:
-                warnings.warn(f"band {b}: no sparse strength reaches chi2 = n_obs; using the "
-                              "Gaussian-matched strength", stacklevel=2)
-            else:
-                beta = found
-        else:
-            beta = float(strength) * scale
-        x, J, k, conv = irls.run(start, beta, tol, max_iter)
-        for key, v in zip(out, (x, beta, J, k, conv, history, irls.cg_iterations), strict=True):
-            out[key].append(v)
-    beta = np.array(out["beta"])
-    return CGSparseMAP(x=np.array(out["x"]), strength=beta / scale, beta=beta, p=float(p),
-                       eps=eps, objective=out["J"], iterations=np.array(out["k"]),
-                       converged=np.array(out["conv"]), search=out["search"],
-                       gaussian=gaussian, cg_iterations=out["cg"],
+    out = band_maps(ne, D, w, Q, strength, p, eps, eps_rel, gaussian, tol, max_iter,
+                    search_iter, auto_rule, lambda b, eps_b: _BandIRLSCG(
+                        ne, b, D, w, p, eps_b, r, gaussian.mean[b], rank, rtol, maxiter,
+                        seed))
+    irls = out.pop("irls")
+    return CGSparseMAP(**out, gaussian=gaussian, cg_iterations=[i.cg_iterations for i in irls],
                        products=ne.AtA.passes - products0)

@@ -235,54 +235,52 @@ def sparse_map(ne, D, w, strength="auto", *, p=DEFAULT_EXPONENT, eps=None,
     Q = gaussian_precision(D, w)
     if gaussian is None:
         gaussian = gaussian_posterior(ne, Q, gaussian_strength, ridge=ridge, std=False)
+    r = _ridge(D, w, ridge)
+    out = band_maps(ne, D, w, Q, strength, p, eps, eps_rel, gaussian, tol, max_iter,
+                    search_iter, auto_rule, lambda b, eps_b: _BandIRLS(
+                        ne, b, D, w, p, eps_b, r, gaussian.mean[b]))
+    return SparseMAP(**{k: v for k, v in out.items() if k != "irls"}, gaussian=gaussian)
+
+
+def band_maps(ne, D, w, Q, strength, p, eps, eps_rel, gaussian, tol, max_iter, search_iter,
+              auto_rule, irls_of):
+    """The per-band strength choice and IRLS run shared by :func:`sparse_map` and the
+    streamed solver; ``irls_of(b, eps_b)`` makes band ``b``'s iteration.  Returns the
+    :class:`SparseMAP` fields (without ``gaussian``) and the iterations (``irls``)."""
     x0 = gaussian.mean
     if eps is None:
         ptp = np.ptp(x0, axis=1)
         eps = eps_rel * np.where(ptp > 0, ptp, np.maximum(np.max(np.abs(x0), axis=1), 1.0))
     eps = np.broadcast_to(np.asarray(eps, float), (ne.n_bands,)).copy()
     scale = strength_scale(ne, Q)
-    r = _ridge(D, w, ridge)
     auto = isinstance(strength, str)
     if auto and strength != "auto":
         raise ValueError(f"strength must be 'auto' or a number, got {strength!r}")
     if auto_rule not in ("discrepancy", "matched", "variance"):
         raise ValueError("auto_rule must be 'discrepancy', 'matched' or 'variance', got "
                          f"{auto_rule!r}")
-    out = {k: [] for k in ("x", "beta", "J", "k", "conv", "search")}
+    out = {k: [] for k in ("x", "beta", "J", "k", "conv", "search", "irls")}
     for b in range(ne.n_bands):
-        irls = _BandIRLS(ne, b, D, w, p, eps[b], r, x0[b])
+        irls = irls_of(b, eps[b])
         start, history = x0[b], []
-        if auto and auto_rule == "matched":
-            beta = matched_strength(D, w, x0[b], gaussian.alpha, p, eps[b])
-        elif auto and auto_rule == "variance":
-            beta = variance_matched_strength(w, gaussian.alpha, ne.sigma[b], p)
-        elif auto:
-            beta = matched_strength(D, w, x0[b], gaussian.alpha, p, eps[b])
-            found, history, start = discrepancy_beta(irls, x0[b], beta, ne.n_obs,
-                                                     search_iter)
-            if found is None:
-                warnings.warn(
-                    f"band {b}: no sparse strength reaches chi2 = n_obs; using the "
-                    "Gaussian-matched strength",
-                    stacklevel=2,
-                )
-            else:
-                beta = found
-        else:
+        if not auto:
             beta = float(strength) * scale
+        elif auto_rule == "variance":
+            beta = variance_matched_strength(w, gaussian.alpha, ne.sigma[b], p)
+        else:
+            beta = matched_strength(D, w, x0[b], gaussian.alpha, p, eps[b])
+            if auto_rule == "discrepancy":
+                found, history, start = discrepancy_beta(irls, x0[b], beta, ne.n_obs,
+                                                         search_iter)
+                if found is None:
+                    warnings.warn(f"band {b}: no sparse strength reaches chi2 = n_obs; "
+                                  "using the Gaussian-matched strength", stacklevel=3)
+                else:
+                    beta = found
         x, J, k, conv = irls.run(start, beta, tol, max_iter)
-        for key, v in zip(out, (x, beta, J, k, conv, history), strict=True):
+        for key, v in zip(out, (x, beta, J, k, conv, history, irls), strict=True):
             out[key].append(v)
     beta = np.array(out["beta"])
-    return SparseMAP(
-        x=np.array(out["x"]),
-        strength=beta / scale,
-        beta=beta,
-        p=float(p),
-        eps=eps,
-        objective=out["J"],
-        iterations=np.array(out["k"]),
-        converged=np.array(out["conv"]),
-        search=out["search"],
-        gaussian=gaussian,
-    )
+    return {"x": np.array(out["x"]), "strength": beta / scale, "beta": beta, "p": float(p),
+            "eps": eps, "objective": out["J"], "iterations": np.array(out["k"]),
+            "converged": np.array(out["conv"]), "search": out["search"], "irls": out["irls"]}
