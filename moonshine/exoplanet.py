@@ -284,8 +284,11 @@ class SpinFit:
 class SpinLikelihood:
     """Gaussian marginal likelihood of a light curve as a function of the spin.
 
-    For a trial spin the light curve is ``y = A(spin) x + n``, ``n ~ N(0, s^2 I)``, with
-    the Gaussian derivative prior ``x ~ N(0, (lam Q')^-1)``.  With the generalized
+    For a trial spin the light curve is ``y = A(spin) x + n``, ``n ~ N(0, s^2 R)``, with
+    the Gaussian derivative prior ``x ~ N(0, (lam Q')^-1)``.  ``R = diag(r^2)`` holds the
+    relative noise of each point, ``r = sigma / geomean(sigma)`` (``R = I`` for a scalar
+    sigma); the rows of ``A`` and ``y`` are whitened by ``r``, and since
+    ``sum log r = 0`` the evidence below is that of the unwhitened data.  With the generalized
     eigen-solution ``AtA v_k = s_k Q' v_k`` (:class:`moonshine.inference.gaussian.
     EvidenceSpectrum`) the log evidence at ``alpha = lam s^2`` is (MacKay 1992;
     Bishop 2006, Eq. 3.86)::
@@ -306,7 +309,13 @@ class SpinLikelihood:
         from .inference.priors import gaussian_precision
 
         self.t = np.asarray(t_jd, float)
-        self.y = np.asarray(y, float)
+        sigma = np.broadcast_to(np.asarray(sigma, float), self.t.shape)
+        if np.any(~(sigma > 0)):
+            raise ValueError("sigma must be positive")
+        log_s = np.log(sigma)
+        # 1 / r, the whitening weights; exactly 1 for one noise level.
+        self.inv_r = np.exp(np.mean(log_s) - log_s) if np.ptp(log_s) > 0 else np.ones_like(log_s)
+        self.y = np.asarray(y, float) * self.inv_r
         self.orbit, self.template, self.grid = orbit, template, grid
         self.radius_km, self.brdf = radius_km, brdf
         D, w = grid.differences()
@@ -337,7 +346,7 @@ class SpinLikelihood:
 
         from .inference.gaussian import AUTO_STRENGTHS
 
-        As = A * self.scale
+        As = A * (self.scale * self.inv_r)[:, None]
         z = self.y * self.scale
         AtA = As.T @ As
         s, V = sl.eigh(AtA, self.Qp, check_finite=False)

@@ -177,6 +177,36 @@ def test_blind_spin_of_an_earth_twin():
     assert truth.period_h - 0.01 < fit.apparent_period_h < synodic + 0.01
 
 
+def test_spin_likelihood_profile_equals_dense_evidence_with_per_point_sigma():
+    """The profiled evidence equals max over (s, alpha) of the dense Gaussian
+    log N(y; 0, s^2 R + (s^2/alpha) A Q'^-1 A^T), R = diag(r^2) from per-point sigma
+    (half the points 10x noisier), maximized here by Nelder-Mead."""
+    from scipy.optimize import minimize
+
+    grid = LatLonGrid(6, 3)
+    rng = np.random.default_rng(3)
+    A = rng.uniform(0.0, 1.0, (40, grid.n_pix))
+    sigma = np.where(np.arange(40) % 2 == 0, 0.02, 0.2)
+    y = A @ rng.uniform(0.2, 0.8, grid.n_pix) + sigma * rng.standard_normal(40)
+    like = X.SpinLikelihood(np.arange(40.0), y, sigma, None, None, grid, 1.0, LAMBERT)
+    value, _ = like.profile(A)
+
+    cov_x = np.linalg.inv(like.Qp)
+    r2 = (sigma / np.exp(np.mean(np.log(sigma)))) ** 2
+
+    def neg(p):
+        s2, alpha = np.exp(2 * p[0]), np.exp(p[1])
+        cov = s2 * np.diag(r2) + (s2 / alpha) * A @ cov_x @ A.T
+        L = np.linalg.cholesky(0.5 * (cov + cov.T))
+        u = np.linalg.solve(L, y)
+        return 0.5 * u @ u + np.log(np.diag(L)).sum() + 20.0 * np.log(2 * np.pi)
+
+    best = min((minimize(neg, [np.log(0.05), a], method="Nelder-Mead",
+                         options={"xatol": 1e-8, "fatol": 1e-10, "maxiter": 4000})
+                for a in (-4.0, 0.0, 4.0)), key=lambda r: r.fun)
+    assert value == pytest.approx(-best.fun, abs=1e-3)
+
+
 def test_periodogram_finds_a_sinusoid():
     """A pure 7.3 h sinusoid on an irregular sampling: the two-term periodogram peaks at
     7.3 h within its resolution."""
