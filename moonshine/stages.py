@@ -317,12 +317,9 @@ def solve(ne, grid, rec):
                 if rec.strength == "auto" else "fixed"}
     if rec.prior == "gaussian":
         return g.mean, g.std, {**diag, "strength": g.strength}
-    # The matrix-free path keeps the discrepancy principle for `auto` (its results in
-    # the README were measured so); the dense path follows reconstruction.sparse_auto.
-    rule = "discrepancy" if streamed else rec.sparse_auto
     sm = (op.sparse_map_cg if streamed else sparse_map)(
         ne, D, w, rec.strength, p=rec.exponent, gaussian=g, tol=rec.tol,
-        max_iter=rec.max_iter, auto_rule=rule)
+        max_iter=rec.max_iter, auto_rule=rec.sparse_auto)
     diag.update(strength=sm.strength, iterations=sm.iterations.tolist(),
                 converged=sm.converged.tolist(), objective=[list(map(float, j))
                                                             for j in sm.objective])
@@ -332,7 +329,7 @@ def solve(ne, grid, rec):
                        "at the Gaussian solution",
             "variance": "sparse prior with the evidence-optimal Gaussian prior's variance "
                         "per difference",
-            "discrepancy": "discrepancy principle (chi2 = n_obs), per band"}[rule]
+            "discrepancy": "discrepancy principle (chi2 = n_obs), per band"}[rec.sparse_auto]
     return sm.x, g.std, diag
 
 

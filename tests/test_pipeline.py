@@ -80,6 +80,37 @@ def test_dask_executor_gives_the_same_results(ci_run, tmp_path):
             assert abs(b[key][:] - ref).max() <= 1e-10 * abs(ref).max(), key
 
 
+@pytest.mark.parametrize("sparse_auto", ["matched", "variance"])
+def test_matrix_free_path_reproduces_the_normal_equations(ci_run, tmp_path, sparse_auto):
+    """A memory budget below ci-small's normal matrix sends the reconstruction down the
+    matrix-free path (CG, evidence fixed point); it follows ``sparse_auto`` and scores
+    as the explicit normal equations do (the ``variance`` run against a dense run of
+    its own)."""
+    import yaml
+
+    work, first, _ = ci_run
+    assert first.returncode == 0, first.stderr
+    exp = yaml.safe_load(CONFIG.read_text())
+    exp["reconstruction"]["sparse_auto"] = sparse_auto
+    scores = {}
+    for path, budget in (("normal", 4.0), ("matrix-free", 1e-4)):
+        if path == "normal" and sparse_auto == "matched":
+            scores[path] = json.loads((work / "results" / "ci-small" / "metrics.json")
+                                      .read_text())
+            continue
+        exp["reconstruction"]["memory_budget_gb"] = budget
+        cfg = tmp_path / f"{path}.yaml"
+        cfg.write_text(yaml.safe_dump(exp))
+        r = run_cli("run", cfg, "--cache-dir", work / "cache", "--quiet", cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+        scores[path] = json.loads((tmp_path / "results" / "ci-small" / "metrics.json")
+                                  .read_text())
+    assert scores["matrix-free"]["strength_method"] == scores["normal"]["strength_method"]
+    assert sparse_auto in scores["matrix-free"]["strength_method"]
+    for key, tol in TOLERANCE.items():
+        assert abs(scores["matrix-free"][key] - scores["normal"][key]) <= tol, key
+
+
 if __name__ == "__main__" and "--update" in sys.argv:
     import subprocess
     import tempfile
