@@ -494,7 +494,7 @@ def level_covariances(exp, grid, tr, y_levels, sigma_levels, pool):
     return covs, infos
 
 
-@stage("reconstruct", "3", upstream=("transfer", "observe"),
+@stage("reconstruct", "4", upstream=("transfer", "observe"),
        sections=("reconstruction", "grid"))
 def reconstruct_stage(ctx, out):
     exp = ctx.exp

@@ -436,7 +436,7 @@ def write_runs(out, x_hat, x_std, n_used, runs, diags):
     out.attrs["diagnostics"] = json.dumps(S._json_safe(diags))
 
 
-@stage("reconstruct", "1", upstream=("transfer", "observe"),
+@stage("reconstruct", "2", upstream=("transfer", "observe"),
        sections=("reconstruction", "grid"), kinds=KIND)
 def planet_reconstruct_stage(ctx, out):
     exp = ctx.exp
