@@ -568,9 +568,19 @@ class Experiment(Strict):
                              "{lines, points, resolution_arcsec}")
         if self.noise.realizations > 1 and self.kind not in ("rim", "planet"):
             raise ValueError("noise.realizations > 1 is for kinds rim and planet")
-        if self.reconstruction.marginalize is not None and self.scene.clouds is None:
+        m, rec = self.reconstruction.marginalize, self.reconstruction
+        if m is not None and self.scene.clouds is None:
             raise ValueError("reconstruction.marginalize needs scene.clouds (a time-varying "
                              "map to marginalize)")
+        if m is not None and (m.sigma_t != "from-clouds" or m.persistence_days is not None):
+            n_pix = self.grid.build().n_pix
+            if 8.0 * n_pix**2 > rec.memory_budget_gb * 1e9:
+                raise ValueError(
+                    f"reconstruction.marginalize: a numeric sigma_t or persistence_days needs "
+                    f"the explicit normal matrix, {8.0 * n_pix**2 / 1e9:.3g} GB for "
+                    f"{n_pix} pixels, over reconstruction.memory_budget_gb "
+                    f"{rec.memory_budget_gb:g}; use sigma_t: from-clouds without "
+                    f"persistence_days, a coarser grid or a larger budget")
         return self
 
     @field_validator("sculpture")

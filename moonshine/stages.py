@@ -397,14 +397,26 @@ def persistence_rho(exp):
                                  else tau)))
 
 
-def _solve_marginalized(tr, ob, y_levels, sigma_levels, grid, rec, covs, bar, pool, rho):
+def marginal_equations(A, y, bins, eta, cov, pool, executor, budget_gb):
+    """Normal equations of Eq. 3 (nightly deviations ``cov`` marginalized out).
+
+    Explicit, the nights mapped on ``pool``, when the normal matrix fits ``budget_gb``;
+    else a streamed operator on ``executor`` for the matrix-free solver.
+    """
+    from .inference import operators as op
+    from .inference.marginal import marginal_normal_equations
+
+    if op.solver_path(A.shape[1], budget_gb * 1e9) == "normal":
+        return marginal_normal_equations(A, y, bins, eta, executor=pool, **cov)
+    return op.streamed_normal_equations(executor, A, y, bins=bins, eta=eta, **cov)
+
+
+def _solve_marginalized(tr, ob, y_levels, sigma_levels, grid, rec, covs, bar, pool, executor,
+                        rho):
     """Reconstructions with the nightly cloud deviations marginalized out, per band: Eq. 3
-    (``rho`` None), or with deviations correlated ``rho`` per day across nights."""
-    from .inference.marginal import (
-        covariance_factor,
-        marginal_normal_equations,
-        persistent_normal_equations,
-    )
+    (``rho`` None), or with deviations correlated ``rho`` per day across nights (explicit
+    normal equations only; the config refuses it over the memory budget)."""
+    from .inference.marginal import covariance_factor, persistent_normal_equations
 
     n_levels, n_bands, _ = y_levels.shape
     A, bins = tr["A"], tr["bin"][:]
@@ -416,8 +428,8 @@ def _solve_marginalized(tr, ob, y_levels, sigma_levels, grid, rec, covs, bar, po
         for b in range(n_bands):
             cov = covs[k][b]
             if rho is None:
-                ne = marginal_normal_equations(A, y_levels[k, b], bins, sigma_levels[k, b],
-                                               executor=pool, **cov)
+                ne = marginal_equations(A, y_levels[k, b], bins, sigma_levels[k, b], cov, pool,
+                                        executor, rec.memory_budget_gb)
             else:
                 if id(cov) not in factors:  # a configured Sigma_t: one factor for all
                     factors[id(cov)] = cov.get("factor")
@@ -454,7 +466,7 @@ def uniform_level(A, y):
     return float(s @ y / max(s @ s, 1e-300))
 
 
-def pilot_surface(exp, grid, A, y, sigma, bins, pool):
+def pilot_surface(exp, grid, A, y, sigma, bins, pool, executor):
     """Surface albedo ``(n_pix,)`` for ``Sigma_t``'s contrast, from the data alone.
 
     The deviations scale with ``albedo - x_surface`` and the surface is the unknown, so
@@ -464,20 +476,23 @@ def pilot_surface(exp, grid, A, y, sigma, bins, pool):
     earth-clouds the result is within 0.02 dB of one built on the true surface.
     """
     from .clouds import surface_from_mean_map
+    from .inference import operators as op
     from .inference.gaussian import gaussian_posterior
-    from .inference.marginal import marginal_normal_equations
     from .inference.priors import gaussian_precision
 
     c = exp.scene.clouds
     level = np.full(grid.n_pix, uniform_level(A, y))
     x0 = surface_from_mean_map(level, grid, c.mean_cover, c.albedo)
     covs, _ = cloud_covariance(exp, grid, x0[None])
-    ne = marginal_normal_equations(A, y, bins, sigma, executor=pool, **covs[0])
-    g = gaussian_posterior(ne, gaussian_precision(*grid.differences()), "auto", std=False)
+    ne = marginal_equations(A, y, bins, sigma, covs[0], pool, executor,
+                            exp.reconstruction.memory_budget_gb)
+    posterior = (op.gaussian_posterior_cg if isinstance(ne, op.StreamedNormalEquations)
+                 else gaussian_posterior)
+    g = posterior(ne, gaussian_precision(*grid.differences()), "auto", std=False)
     return surface_from_mean_map(g.mean[0], grid, c.mean_cover, c.albedo)
 
 
-def level_covariances(exp, grid, tr, y_levels, sigma_levels, pool):
+def level_covariances(exp, grid, tr, y_levels, sigma_levels, pool, executor):
     """``Sigma_t`` per noise level and band (``covs[k][b]``) and what to record of them."""
     n_levels, n_bands, _ = y_levels.shape
     if exp.reconstruction.marginalize.sigma_t != "from-clouds":
@@ -487,7 +502,7 @@ def level_covariances(exp, grid, tr, y_levels, sigma_levels, pool):
     covs, infos = [], []
     for k in range(n_levels):
         surface = np.stack([pilot_surface(exp, grid, A, y_levels[k, b], sigma_levels[k, b],
-                                          bins, pool) for b in range(n_bands)])
+                                          bins, pool, executor) for b in range(n_bands)])
         c_k, info = cloud_covariance(exp, grid, surface)
         covs.append(c_k)
         infos.append({**info, "surface": "estimated from the data (stages.pilot_surface)"})
@@ -513,10 +528,12 @@ def reconstruct_stage(ctx, out):
     results = {}
     if rec.marginalize is not None:
         with ThreadPoolExecutor(2) as pool:
-            covs, infos = level_covariances(exp, grid, tr, y_levels, sigma_levels, pool)
+            covs, infos = level_covariances(exp, grid, tr, y_levels, sigma_levels, pool,
+                                            ctx.executor)
             rho = persistence_rho(exp)
             results["marginalized"] = _solve_marginalized(tr, ob, y_levels, sigma_levels, grid,
-                                                          rec, covs, bar, pool, rho)
+                                                          rec, covs, bar, pool, ctx.executor,
+                                                          rho)
         for info in infos:
             info["persistence_rho_per_day"] = rho
         # i.i.d. treatment (Fig. 6e): the clouds' mean variance per observation is added to

@@ -219,3 +219,29 @@ def test_persistent_clouds_marginalized_through_the_config(clouds_run):
     by = {r["variant"]: r for r in json.loads(
         (work / "persistent" / "metrics.json").read_text())["runs"]}
     assert by["marginalized"]["psnr_db"] > by["iid"]["psnr_db"] + 3.0
+
+
+@pytest.mark.slow  # ~130 s: CG on a grid the explicit path solves in 30 s
+def test_marginalized_solve_goes_matrix_free_over_the_memory_budget(clouds_run):
+    """With the normal matrix over ``memory_budget_gb`` the nights are whitened on the
+    streamed operator and solved by CG: the same maps as the explicit normal equations
+    (Cholesky) within the stochastic strength's scatter."""
+    import yaml
+
+    from moonshine import config, pipeline
+
+    work = clouds_run[1].parent
+    cfg = yaml.safe_load((work / "clouds.yaml").read_text())
+    cfg["reconstruction"]["memory_budget_gb"] = 0.01  # 2,250 pixels need 0.04 GB
+    cfg["output"] = {"figures": False, "fits": False, "dir": str(work / "streamed")}
+    path = work / "streamed.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    records = pipeline.run(config.load(path), work / "cache")
+    with h5py.File(next(r["path"] for r in records if r["name"] == "reconstruct")) as f:
+        assert all(d[0]["solver"] == "matrix-free CG"
+                   for d in json.loads(f.attrs["variant_diagnostics"]))
+    new = {r["variant"]: r for r in json.loads(
+        (work / "streamed" / "metrics.json").read_text())["runs"]}
+    for run in clouds_run[0]["runs"]:
+        assert new[run["variant"]]["psnr_db"] == pytest.approx(run["psnr_db"], abs=0.3)
+        assert new[run["variant"]]["pearson_r"] == pytest.approx(run["pearson_r"], abs=0.02)

@@ -52,6 +52,12 @@ BAD = [
      "reconstruction.marginalize"),
     ("negative persistence", lambda d: d.update(reconstruction={"marginalize": {
         "persistence_days": -1}}), "reconstruction.marginalize.persistence_days"),
+    ("persistence over the memory budget", lambda d: d.update(
+        scene={"clouds": {}}, reconstruction={"memory_budget_gb": 1e-6, "marginalize": {
+            "persistence_days": 3}}), "reconstruction.marginalize"),
+    ("numeric sigma_t over the memory budget", lambda d: d.update(
+        scene={"clouds": {}}, reconstruction={"memory_budget_gb": 1e-6, "marginalize": {
+            "sigma_t": 0.05}}), "reconstruction.marginalize"),
 ]
 
 
