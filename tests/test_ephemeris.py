@@ -72,8 +72,21 @@ def test_topocentric_altitudes_match_astropy(astropy_de421):
     frame = AltAz(obstime=t_astropy, location=loc)  # pressure 0: no refraction
     moon = get_body("moon", t_astropy, loc).transform_to(frame)
     sun = get_body("sun", t_astropy, loc).transform_to(frame)
-    assert np.max(np.abs(moon.alt.deg - out["target_alt_deg"])) < 0.05
-    assert np.max(np.abs(sun.alt.deg - out["sun_alt_deg"])) < 0.05
+    # Agreement is 0.6" (1.7e-4 deg); 3.6" catches a flipped aberration (36") or UTC
+    # taken for UT1 (up to 0.9 s of the Earth's turn, 14").
+    assert np.max(np.abs(moon.alt.deg - out["target_alt_deg"])) < 1e-3
+    assert np.max(np.abs(sun.alt.deg - out["sun_alt_deg"])) < 1e-3
+
+
+def test_aberration_of_a_direction_across_the_motion_is_v_over_c():
+    """Bradley's aberration: at right angles to the velocity a direction turns by
+    arctan(v/c) toward it (20.49" for the Earth's 29.78 km/s); along it, not at all."""
+    v = np.array([0.0, 29.78, 0.0])
+    across = E.aberrate(np.array([1.0, 0.0, 0.0]), v)
+    angle = np.degrees(np.arctan2(across[1], across[0])) * 3600.0
+    assert angle == pytest.approx(np.degrees(np.arctan(29.78 / 299792.458)) * 3600.0, abs=1e-6)
+    assert angle == pytest.approx(20.49, abs=0.01)
+    np.testing.assert_allclose(E.aberrate(np.array([0.0, 1.0, 0.0]), v), [0.0, 1.0, 0.0])
 
 
 def test_moon_distance_matches_astropy(astropy_de421):
@@ -174,3 +187,18 @@ def test_earth_rotation_matches_skyfield_itrs():
     R = E.earth_rotation(t)
     ref = np.moveaxis(itrs.rotation_at(t), -1, 0)  # GCRS -> ITRS
     assert np.max(np.abs(R - np.swapaxes(ref, 1, 2))) < 1e-8  # 2 mas
+
+
+@pytest.mark.parametrize("target, key", [("moon", "moon"), ("mars", "mars barycenter")])
+def test_illuminated_fraction_and_phase_angle_match_skyfields_almanac(target, key):
+    """Skyfield's almanac (its own apparent positions, light-time and Sun direction) gives
+    the geocentric illuminated fraction and phase angle over two years to 1e-8."""
+    from skyfield import almanac
+
+    t = E.timescale().tt_jd(2455197.5 + np.linspace(0.0, 700.0, 60))
+    out = E.compute(t, None, target=target)
+    eph = E.load_kernel()
+    np.testing.assert_allclose(out["illuminated_fraction"],
+                               almanac.fraction_illuminated(eph, key, t), atol=1e-6)
+    np.testing.assert_allclose(out["phase_angle_deg"],
+                               np.degrees(almanac.phase_angle(eph, key, t).radians), atol=1e-4)

@@ -45,6 +45,23 @@ def test_periastron_and_apoastron_distances():
     assert r == pytest.approx([1.0, 3.0], rel=1e-12)
 
 
+def test_eccentric_orbit_is_a_conic_swept_at_kepler_areal_rate():
+    """e = 0.5 at every phase: the position's own angle f satisfies the conic
+    r (1 + e cos f) = a (1 - e^2), and the areal rate |r x dr/dt| / 2 is Kepler's second
+    law's pi a b / P (b = a sqrt(1 - e^2)), by central differences."""
+    e, a_au, period = 0.5, 2.0, 100.0
+    o = X.Orbit(period_days=period, periastron_jd=T0, eccentricity=e, semi_major_axis_au=a_au,
+                inclination_deg=0.0, periastron_deg=0.0)
+    t = T0 + np.linspace(0.0, period, 97)
+    pos, _ = X.orbit_position(t, o)
+    r, f = np.linalg.norm(pos, axis=1), np.arctan2(pos[:, 1], pos[:, 0])
+    np.testing.assert_allclose(r * (1 + e * np.cos(f)), o.a_km * (1 - e**2), rtol=1e-12)
+    h = 1e-3
+    vel = (X.orbit_position(t + h, o)[0] - X.orbit_position(t - h, o)[0]) / (2 * h)
+    rate = 0.5 * np.linalg.norm(np.cross(pos, vel), axis=1)
+    np.testing.assert_allclose(rate, np.pi * o.a_km**2 * np.sqrt(1 - e**2) / period, rtol=1e-6)
+
+
 def test_kepler_third_law_gives_one_au():
     """A sidereal year around one solar mass: a = 1.000 AU (the Earth's 1.00000102 AU,
     IAU; the Earth's own mass, 3e-6 of the Sun's, is not included here)."""

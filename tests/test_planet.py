@@ -239,7 +239,8 @@ def test_hapke_moon_follows_allens_phase_law():
     F = disk_flux(HAPKE, a)
     model = -2.5 * np.log10(F / F[0])
     resid = model - (allen_v(a) - allen_v(10.0))
-    assert np.abs(resid).max() < 0.15  # measured 0.037 mag
+    # Measured 0.037 mag; 0.06 fails a smooth surface (0.35) or a w of 0.5 (0.17).
+    assert np.abs(resid).max() < 0.06
 
 
 def test_hapke_full_moon_is_flat():

@@ -152,6 +152,29 @@ def test_uniform_minnaert_mars_at_zero_phase_is_the_closed_form(tmp_path, astrop
     assert y == pytest.approx(closed, rel=2e-4)  # measured 5.7e-5
 
 
+def test_phase_correction_makes_a_uniform_mars_follow_mallama_hilton(tmp_path, astropy_de421):
+    """At 40 deg phase (2009-10-15) with ``target.phase_correction`` the uniform Minnaert
+    Mars has the zero-phase closed form times Mallama & Hilton's (2018) law,
+    10**(-0.4 (0.02267 a - 0.0001302 a^2)), with a and the distances from astropy."""
+    path = make_config(tmp_path, time={"start": "2009-10-15T00:00:00Z",
+                                       "stop": "2009-10-15T12:00:00Z", "step": "4h"},
+                       target={"body": "mars", "phase_correction": "mallama-hilton-2018"})
+    files = run_to(path, tmp_path, until="observe")
+    with h5py.File(files["transfer"]) as tr, h5py.File(files["observe"]) as ob, \
+            h5py.File(files["ephemeris"]) as eph:
+        y = ob["y_clean"][0]
+        utc = [u.decode() for u in eph["utc"][:][tr["time_index"][:]]]
+    to_mars, to_sun, _ = astropy_geometry(utc)
+    d_obs = np.linalg.norm(to_mars, axis=1)
+    d_sun = np.linalg.norm(to_sun, axis=1)
+    a = np.degrees(np.arccos(np.sum(-to_mars * to_sun, 1) / (d_obs * d_sun)))
+    zero_phase = (0.25 * 1361.0 / (d_sun / 149_597_870.7) ** 2 * (3389.5 / d_obs) ** 2
+                  * math.pi / (2 * 0.72 + 1))
+    law = 10.0 ** (-0.4 * (0.02267 * a - 0.0001302 * a**2))
+    assert a.min() > 39.0
+    assert y == pytest.approx(zero_phase * law, rel=5e-4)  # measured 9.8e-5
+
+
 def test_sub_earth_longitude_track_matches_the_rotation_formula(tmp_path, astropy_de421):
     """Around the 2010-01-29 opposition, hourly: the stored sub-observer longitude equals
     the IAU 2015 formula evaluated here at the emission time (1e-3 deg), and the

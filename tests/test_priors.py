@@ -48,11 +48,19 @@ def test_quadratic_form_is_weighted_sum_of_squared_neighbour_differences():
 
 
 def test_polar_differences_weigh_more():
-    # Weights are inversely proportional to pixel area: the row of pixels next to a pole
-    # has solid angle ~ sin(dlat) smaller than the equatorial rows.
+    """Weights inversely proportional to the pair's mean area (the paper, Sec. 3.1), by
+    hand on an 8 x 6 grid: row areas (2 pi / 8)(sin top - sin bottom) for 30-degree bands;
+    diag(Q) of a pixel sums its two longitude edges and its one or two latitude edges."""
     grid = LatLonGrid(8, 6)
     Q = gaussian_precision(*grid.differences()).diagonal().reshape(grid.shape)
-    assert Q[0, 0] > 2 * Q[2, 0]
+    edges = np.radians([90.0, 60.0, 30.0, 0.0, -30.0, -60.0, -90.0])
+    area = (2 * np.pi / 8) * (np.sin(edges[:-1]) - np.sin(edges[1:]))
+    mean = area.mean()
+    expected = [2 * mean / area[r] + sum(mean / (0.5 * (area[r] + area[q]))
+                                         for q in (r - 1, r + 1) if 0 <= q < 6)
+                for r in range(6)]
+    for c in range(8):
+        np.testing.assert_allclose(Q[:, c], expected, rtol=1e-12)
 
 
 def test_sparse_penalty_closed_form():
