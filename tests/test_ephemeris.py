@@ -161,13 +161,49 @@ def test_moon_librations_within_published_bounds():
     """Optical librations: about +-7.9 deg in longitude and +-6.7 deg in latitude."""
     ts = E.timescale()
     t = ts.utc(2010, 1, np.arange(1, 400, 0.25))
-    out = E.compute(t, None)
-    to_earth = -out["moon_km"] / np.linalg.norm(out["moon_km"], axis=1, keepdims=True)
-    bf = np.einsum("nji,nj->ni", out["moon_rot"], to_earth)
-    lon = np.degrees(np.arctan2(bf[:, 1], bf[:, 0]))
-    lat = np.degrees(np.arcsin(bf[:, 2]))
+    lon, lat = _sub_earth_lon_lat(E.compute(t, None))
     assert 6.5 < np.max(np.abs(lon)) < 8.2
     assert 6.0 < np.max(np.abs(lat)) < 7.0
+
+
+def _sub_earth_lon_lat(out):
+    to_earth = -out["moon_km"] / np.linalg.norm(out["moon_km"], axis=1, keepdims=True)
+    bf = np.einsum("nji,nj->ni", out["moon_rot"], to_earth)
+    return np.degrees(np.arctan2(bf[:, 1], bf[:, 0])), np.degrees(np.arcsin(bf[:, 2]))
+
+
+def test_moon_librations_match_astronomy_engine_and_meeus():
+    """The sub-Earth point against astronomy-engine's ``Libration`` (its own lunar theory
+    and Meeus's physical libration, not the IAU model) over 400 days: measured 0.008 deg
+    in longitude, 0.028 in latitude (the two models' mean-Earth frames differ by ~0.02);
+    and Meeus, Astronomical Algorithms, Example 53.a, 1992-04-12 0h TD: l = -1.23,
+    b = +4.20 deg."""
+    import astronomy
+
+    ts = E.timescale()
+    t = ts.utc(2010, 1, np.arange(1.0, 400.0, 2.7))
+    lon, lat = _sub_earth_lon_lat(E.compute(t, None))
+    ref = [astronomy.Libration(astronomy.Time.FromTerrestrialTime(tt - 2451545.0))
+           for tt in t.tt]
+    dlon = (lon - np.array([r.elon for r in ref]) + 180.0) % 360.0 - 180.0
+    assert np.abs(dlon).max() < 0.02
+    assert np.abs(lat - np.array([r.elat for r in ref])).max() < 0.05
+    lon, lat = _sub_earth_lon_lat(E.compute(ts.tt(1992, 4, 12, np.array([0.0])), None))
+    assert lon[0] == pytest.approx(-1.23, abs=0.01)
+    assert lat[0] == pytest.approx(4.20, abs=0.04)
+
+
+def test_mars_orientation_matches_astronomy_engine():
+    """IAU 2015 Mars pole and prime meridian against astronomy-engine's ``RotationAxis``
+    (the same report's coefficients, typed by others), 1963 to 2040."""
+    import astronomy
+
+    jd = np.array([2438000.5, 2451545.0, 2455226.5, 2466000.5])
+    a0, d0, w = E.mars_orientation(jd)
+    for k, tt in enumerate(jd - 2451545.0):
+        r = astronomy.RotationAxis(astronomy.Body.Mars, astronomy.Time.FromTerrestrialTime(tt))
+        assert (a0[k], d0[k]) == pytest.approx((15.0 * r.ra, r.dec), abs=1e-8)
+        assert (w[k] - r.spin + 180.0) % 360.0 - 180.0 == pytest.approx(0.0, abs=1e-8)
 
 
 def test_splined_states_match_direct_evaluation():
