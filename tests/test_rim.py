@@ -222,6 +222,29 @@ def test_rows_with_sub_samples_converge_to_the_earthshine_value(fig3_instant):
     assert A[0].sum() < 0.5 * A[39].sum()  # the limb element: half sky, Earth half set
 
 
+def test_earthrise_rows_match_a_finely_sampled_earthshine_kernel(fig3_instant):
+    """Rows whose Earth is partly below the horizon (depths 1-7 at 0.07", one sub-sample)
+    equal the single-pixel earthshine kernel at the same lunar point, run with 16 x 16
+    sub-pixels.  That kernel is an independent code path: it decides the horizon at each
+    sub-pixel centre (no analytic ramp) and evaluates r, cos_emit, cos_inc and the BRDF
+    per sub-pixel, so it checks the ramp's visible fraction, its mean max(h, 0) and the
+    mean cos_inc given to the BRDF.  The rim matrix uses 4 x 4 sub-pixels (a coarser
+    terminator and Earth limb): agreement to 3e-3 in row sums, 5e-3 of the row maximum
+    per pixel (measured: 8e-4 and 3.5e-3 at 43% visibility, 3e-5 and 8e-4 when whole)."""
+    g = fig3_instant
+    s = _samples(g, lines=3, points=8, resolution_arcsec=0.07, subsamples=1)
+    A = rim.rim_matrix(s, g["sun_km"], g["earth_rot"], GRID, supersample=4)
+    vis = rim.point_visibility(s, g["earth_rot"], GRID)
+    rows = np.flatnonzero(s["depth"] >= 1)
+    assert np.min(vis[rows]) < 0.5 and np.sum(vis[rows] < 0.99) >= 8  # the horizon cuts
+    for r in rows:
+        B, kept, _ = es.earthshine_matrix(*_one_time(g), GRID, [s["lat_deg"][r]],
+                                          [s["lon_deg"][r]], supersample=16)
+        assert kept.tolist() == [0]
+        assert A[r].sum() == pytest.approx(B[0].sum(), rel=3e-3), (r, vis[r])
+        assert np.max(np.abs(A[r] - B[0])) < 5e-3 * B[0].max(), (r, vis[r])
+
+
 
 def test_transfer_stage_contract(tmp_path):
     from moonshine.config import Experiment
