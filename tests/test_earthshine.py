@@ -355,3 +355,48 @@ def test_chunks_progress_dtype(month):
                                dtype=np.float32)[0]
     assert A32.dtype == np.float32
     np.testing.assert_allclose(A32, A, rtol=1e-6, atol=1e-6 * A.max())
+
+
+def test_rows_from_astropy_geometry_match_the_ephemeris_rows(astropy_de421):
+    """End to end with independent geometry: the Sun, the Moon (DE421 through astropy,
+    light time iterated here), Boston (``EarthLocation.get_gcrs``) and the Earth's
+    orientation (astropy's ITRS -> GCRS through ERFA), fed to the plain loop, reproduce
+    the rows built from moonshine's skyfield ephemeris on three ci-small evenings.  The
+    lunar orientation is the IAU model in both (tested against astronomy-engine)."""
+    import astropy.units as u
+    from astropy.coordinates import GCRS, ITRS, CartesianRepresentation, EarthLocation
+    from astropy.coordinates import get_body_barycentric
+    from astropy.time import Time
+
+    from moonshine import ephemeris as E
+
+    utc = ["2010-02-21T01:00:00", "2010-02-22T02:30:00", "2010-02-23T04:00:00"]
+    t_ap = Time(utc, scale="utc")
+    site = E.SITES["boston"]
+    ours = E.compute(E.timescale().from_astropy(t_ap), site)
+    grid = LatLonGrid(24, 12)
+    lat, lon = es.lunar_points("bbso10")
+    A, kept, _ = es.earthshine_matrix(ours["sun_km"], ours["moon_km"], ours["observer_km"],
+                                      ours["earth_rot"], ours["moon_rot"], grid, lat, lon)
+    assert kept.tolist() == [0, 1, 2]
+
+    earth = get_body_barycentric("earth", t_ap).xyz.to_value(u.km).T
+
+    def geocentric(body):
+        lt = np.zeros(len(utc))
+        for _ in range(4):
+            pos = get_body_barycentric(body, t_ap - lt * u.s).xyz.to_value(u.km).T - earth
+            lt = np.linalg.norm(pos, axis=1) / 299792.458
+        return pos
+
+    loc = EarthLocation.from_geodetic(site[1] * u.deg, site[0] * u.deg, site[2] * u.m)
+    obs = loc.get_gcrs(t_ap).cartesian.xyz.to_value(u.km).T
+    erot = np.empty((len(utc), 3, 3))
+    for k, axis in enumerate(np.eye(3) * 1e4):  # body-fixed axes, 10,000 km long
+        itrs = ITRS(CartesianRepresentation(*axis, unit=u.km), obstime=t_ap)
+        erot[:, :, k] = itrs.transform_to(GCRS(obstime=t_ap)).cartesian.xyz.to_value(u.km).T
+    erot /= 1e4
+    ref = loop_rows(geocentric("sun"), geocentric("moon"), obs, erot, ours["moon_rot"], grid,
+                    lat, lon, range(len(utc)))
+    scale = ref.max(axis=1, keepdims=True)
+    assert np.abs(A - ref).max() / scale.min() < 1e-5  # measured 1.3e-6; Earth turned back: 1.06
