@@ -135,6 +135,18 @@ def test_deviation_covariance_uniform_surface():
     area = grid.solid_angle / grid.solid_angle.sum()
     assert dv.sigma[0] == pytest.approx(np.sqrt(expected @ area), rel=0.05)
     np.testing.assert_allclose(dv.pixel_sigma[0] ** 2, expected, rtol=0.25)
+    # Between pixels: Cov(c_i, c_j) = Phi2(h_i, h_j; r_ij / (1 + s^2)) - E c_i E c_j with
+    # r_ij the latent correlation (exp(-chord^2 / 2L^2), 0.25 at the 15-degree spacing of
+    # the equatorial ring); F F^T averaged over the ring's neighbours matches it (measured
+    # ratio 0.99; against a latent length of 2,000 km it is 0.35, of 500 km 59).
+    ring = np.flatnonzero(grid.lat_rad == grid.lat_rad[np.argmin(np.abs(grid.lat_rad))])
+    F = dv.factor[0]
+    h = norm.ppf(f[ring[0]])
+    r = C.latent_covariance(grid.normals[ring[0]] @ grid.normals[ring[1]]) / (1.0 + s**2)
+    exact = 0.25 * (multivariate_normal(mean=[0, 0], cov=[[1, r], [r, 1]]).cdf([h, h])
+                    - f[ring[0]] ** 2)
+    empirical = np.mean(np.sum(F[ring] * F[np.roll(ring, -1)], axis=1))
+    assert empirical == pytest.approx(exact, rel=0.15)
     # Correlated over roughly the latent length (1000 km): an e-folding of 5-20 deg.
     assert 5.0 < dv.length_deg[0] < 20.0
     dense = dv.dense(grid)

@@ -224,26 +224,48 @@ def test_rows_with_sub_samples_converge_to_the_earthshine_value(fig3_instant):
 
 def test_earthrise_rows_match_a_finely_sampled_earthshine_kernel(fig3_instant):
     """Rows whose Earth is partly below the horizon (depths 1-7 at 0.07", one sub-sample)
-    equal the single-pixel earthshine kernel at the same lunar point, run with 16 x 16
-    sub-pixels.  That kernel is an independent code path: it decides the horizon at each
-    sub-pixel centre (no analytic ramp) and evaluates r, cos_emit, cos_inc and the BRDF
-    per sub-pixel, so it checks the ramp's visible fraction, its mean max(h, 0) and the
-    mean cos_inc given to the BRDF.  The rim matrix uses 4 x 4 sub-pixels (a coarser
-    terminator and Earth limb): agreement to 3e-3 in row sums, 5e-3 of the row maximum
-    per pixel (measured: 8e-4 and 3.5e-3 at 43% visibility, 3e-5 and 8e-4 when whole)."""
+    against the single-pixel earthshine kernel at the same lunar point with 16 x 16
+    sub-pixels: an independent code path that decides the horizon at each sub-pixel centre
+    (no analytic ramp) and evaluates r, cos_emit, cos_inc and the BRDF per sub-pixel.
+
+    The rim matrix uses 4 x 4 sub-pixels.  Whole rows agree to 3e-3 (sums) and 5e-3 of the
+    row maximum (pixels), but at that resolution the ramp moves a row by less than the
+    other sub-pixel errors (a binary horizon test passes both).  So the ramp is checked on
+    its own pixels: those the horizon crosses, and neither the terminator nor the Earth's
+    limb (decided at pixel centres by both codes), as seen on the 16x grid.  Their sum
+    agrees to 1e-2 and without bias; weighting a cut pixel by its visible fraction times
+    the centre height, or dropping the ramp, biases it by -1e-2 to -3e-2 on every row.
+    Measured: sums 8e-4 (43% visible) and 3e-5 (whole Earth up), pixels 3.5e-3, horizon
+    bands 4.9e-3 at most, 1e-3 on average."""
     g = fig3_instant
     s = _samples(g, lines=3, points=8, resolution_arcsec=0.07, subsamples=1)
     A = rim.rim_matrix(s, g["sun_km"], g["earth_rot"], GRID, supersample=4)
     vis = rim.point_visibility(s, g["earth_rot"], GRID)
-    rows = np.flatnonzero(s["depth"] >= 1)
-    assert np.min(vis[rows]) < 0.5 and np.sum(vis[rows] < 0.99) >= 8  # the horizon cuts
-    for r in rows:
+    fine, parent = GRID.supersampled(16)
+    normal = fine.normals @ g["earth_rot"].T
+    lit = normal @ g["sun_km"] > 0
+
+    def n_sub(flag):  # per grid pixel, how many of its 256 sub-pixels have the flag
+        return np.bincount(parent, weights=flag, minlength=GRID.n_pix)
+
+    band_err = []
+    for r in np.flatnonzero(s["depth"] >= 1):
         B, kept, _ = es.earthshine_matrix(*_one_time(g), GRID, [s["lat_deg"][r]],
                                           [s["lon_deg"][r]], supersample=16)
         assert kept.tolist() == [0]
-        assert A[r].sum() == pytest.approx(B[0].sum(), rel=3e-3), (r, vis[r])
-        assert np.max(np.abs(A[r] - B[0])) < 5e-3 * B[0].max(), (r, vis[r])
-
+        B = B[0]
+        assert A[r].sum() == pytest.approx(B.sum(), rel=3e-3), (r, vis[r])
+        assert np.max(np.abs(A[r] - B)) < 5e-3 * B.max(), (r, vis[r])
+        p, m = s["position_km"][r, 0], s["normal"][r, 0]
+        d = R_E * normal - p
+        up = n_sub(d @ m > 0)
+        band = (up > 0) & (up < 256) & (n_sub(lit & (np.einsum("ki,ki->k", normal, d) < 0))
+                                        == 256)  # cut by the horizon only
+        if band.sum() >= 10:
+            band_err.append(A[r][band].sum() / B[band].sum() - 1)
+    assert len(band_err) >= 8 and np.min(vis) < 0.5  # the horizon really cuts the Earth
+    assert np.max(np.abs(band_err)) < 1e-2
+    assert abs(np.mean(band_err)) < 3e-3
 
 
 def test_transfer_stage_contract(tmp_path):
