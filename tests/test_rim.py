@@ -248,8 +248,10 @@ def test_earthrise_rows_match_a_finely_sampled_earthshine_kernel(fig3_instant):
     def n_sub(flag):  # per grid pixel, how many of its 256 sub-pixels have the flag
         return np.bincount(parent, weights=flag, minlength=GRID.n_pix)
 
+    rows = np.flatnonzero(s["depth"] >= 1)
+    assert np.min(vis[rows]) < 0.5  # the horizon really cuts the Earth
     band_err = []
-    for r in np.flatnonzero(s["depth"] >= 1):
+    for r in rows:
         B, kept, _ = es.earthshine_matrix(*_one_time(g), GRID, [s["lat_deg"][r]],
                                           [s["lon_deg"][r]], supersample=16)
         assert kept.tolist() == [0]
@@ -263,7 +265,7 @@ def test_earthrise_rows_match_a_finely_sampled_earthshine_kernel(fig3_instant):
                                         == 256)  # cut by the horizon only
         if band.sum() >= 10:
             band_err.append(A[r][band].sum() / B[band].sum() - 1)
-    assert len(band_err) >= 8 and np.min(vis) < 0.5  # the horizon really cuts the Earth
+    assert len(band_err) >= 8
     assert np.max(np.abs(band_err)) < 1e-2
     assert abs(np.mean(band_err)) < 3e-3
 
