@@ -29,6 +29,13 @@ from . import __version__
 log = logging.getLogger("moonshine")
 
 
+def default_mode(mode=0o666):
+    """``mode`` under the process's umask: what ``open`` or ``mkdir`` would give."""
+    mask = os.umask(0o022)  # reading the mask means setting it; restored at once
+    os.umask(mask)
+    return mode & ~mask
+
+
 class CacheError(OSError):
     """The cache directory cannot be used (read-only, full, not a directory)."""
 
@@ -108,6 +115,7 @@ class Cache:
                     final.unlink(missing_ok=True)
             fd, tmp = tempfile.mkstemp(prefix=f".{key[:16]}.", suffix=".tmp", dir=final.parent)
             os.close(fd)
+            os.chmod(tmp, default_mode(0o666))  # mkstemp makes it private (0600)
             try:
                 with h5py.File(tmp, "w") as f:
                     f.attrs["stage"] = stage

@@ -50,6 +50,25 @@ def night_bins(jd, mask, max_gap_days, site=None):
     return bins
 
 
+def require_observable(obs_attrs, n_kept, limits):
+    """Raise a one-line ``ValueError`` when no instant passed the limits.
+
+    ``obs_attrs``: the observability stage's attributes (``n_<reason>`` counts);
+    ``limits``: the resolved observability settings.  The message counts each reason
+    against the config field that decides it.
+    """
+    if n_kept:
+        return
+    n = {word: int(obs_attrs[f"n_{word}"]) for word in REASONS.values()}
+    fields = {"target_low": f"min_target_altitude_deg {limits.min_target_altitude_deg:g}",
+              "sun_high": f"max_sun_altitude_deg {limits.max_sun_altitude_deg:g}",
+              "too_illuminated": f"max_illuminated_fraction {limits.max_illuminated_fraction}"}
+    why = ", ".join(f"{n[w]} fail {fields[w]}" for w in fields if n[w])
+    raise ValueError(f"observability: none of the {sum(n.values())} times passes the limits "
+                     f"({why}); widen time or the observability limits (see `moonshine "
+                     "simulate --until observability`)")
+
+
 def counts(reason):
     """Number of instants per reason word."""
     return {word: int(np.sum(reason == code)) for code, word in REASONS.items()}

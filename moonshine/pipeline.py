@@ -179,6 +179,12 @@ def results_dir(exp):
     return Path(exp.output.dir) if exp.output.dir else Path("results") / exp.name
 
 
+def plan_dir(exp):
+    """Where ``moonshine plan`` publishes: beside the run's results, never over them."""
+    folder = results_dir(exp)
+    return folder.with_name(f"{folder.name}-plan")
+
+
 def report_status(exp, key):
     try:
         data = json.loads((results_dir(exp) / "metrics.json").read_text())
@@ -200,6 +206,10 @@ def run(exp, cache_dir, until=None, force=False, progress=None, summary=None, ex
     progress = progress or silent
     cache = Cache(cache_dir)
     names = chain(exp, until)
+    if set(RESULT_STAGES) & set(names):
+        from .stages import check_replaceable
+
+        check_replaceable(results_dir(exp))  # before hours of work, not after
     rows = [r for r in plan(exp, cache) if r["name"] in names]
     keys = {r["name"]: r["key"] for r in rows if r["key"]}
     paths, records = {}, []

@@ -273,7 +273,7 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
     from .config import Plan
     from .identifiability import summary
     from .inference.priors import gaussian_precision
-    from .pipeline import results_dir, run, silent
+    from .pipeline import plan_dir, run, silent
     from .stages_planet import evenly_spread
 
     cfg = exp.plan or Plan()
@@ -402,7 +402,7 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
             _figures(tmp / "figures", grid, x_true, maps, runs, design, utc, unit, res)
         return metrics
 
-    S.publish(results_dir(exp), build)
+    S.publish(plan_dir(exp), build)
     return metrics
 
 

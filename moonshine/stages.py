@@ -166,8 +166,12 @@ def transfer_stage(ctx, out):
     eph, obs = ctx.inputs["ephemeris"], ctx.inputs["observability"]
     grid = exp.grid.build()
     idx = np.flatnonzero(obs["mask"][:])
+    observability.require_observable(obs.attrs, len(idx), exp.resolved_observability())
     build = _planet_transfer if exp.kind == "planet" else _earthshine_transfer
     time_index = build(ctx, out, eph, idx, grid)
+    if len(time_index) == 0:
+        raise ValueError(f"target.sample_points: at none of the {len(idx)} observable times "
+                         "is a lunar sample point lit by the Earth and seen by the observer")
     out["time_index"] = time_index
     out["bin"] = obs["bin"][:][time_index]
     coverage = np.zeros(grid.n_pix)
@@ -845,6 +849,19 @@ def provenance(exp):
             "inputs_sha256": inputs}
 
 
+def check_replaceable(folder):
+    """Refuse to replace ``folder`` unless it is absent, empty or a results folder (one
+    with ``metrics.json``): publishing swaps the whole folder, and must never delete a
+    user's files."""
+    from pathlib import Path
+
+    folder = Path(folder)
+    if folder.exists() and not (folder / "metrics.json").is_file() and (
+            not folder.is_dir() or any(folder.iterdir())):
+        raise ValueError(f"output.dir: {folder} exists and is not a moonshine results folder "
+                         "(no metrics.json); give a new or empty folder")
+
+
 def publish(final, build):
     """Write a results folder atomically: ``build(tmp)`` fills a temporary folder beside it.
 
@@ -855,10 +872,14 @@ def publish(final, build):
     import tempfile
     from pathlib import Path
 
+    from .cache import default_mode
+
     final = Path(final)
+    check_replaceable(final)
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", dir=final.parent))
     try:
+        tmp.chmod(default_mode(0o777))  # mkdtemp makes it private; results are shared
         (tmp / "figures").mkdir()
         metrics = build(tmp)
         (tmp / "metrics.json").write_text(json.dumps(_json_safe(metrics), indent=2))

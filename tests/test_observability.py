@@ -51,3 +51,22 @@ def test_month_count_matches_astropy(astropy_de421):
                              out["illuminated_fraction"], 2.0, -8.0, 0.85) == 0)
     assert ref > 500
     assert abs(ours - ref) <= 0.005 * ref
+
+
+def test_no_observable_time_is_one_line_naming_the_limits(tmp_path):
+    """A daytime window: every time fails the Sun limit; the run stops at the transfer
+    with one line that counts the failures per limit (exit 2), no transfer written."""
+    import yaml
+
+    from .conftest import ROOT, run_cli
+
+    exp = yaml.safe_load((ROOT / "configs" / "ci-small.yaml").read_text())
+    exp["time"] = {"start": "2010-02-20T15:00:00Z", "stop": "2010-02-20T16:00:00Z",
+                   "step": "20min"}
+    cfg = tmp_path / "day.yaml"
+    cfg.write_text(yaml.safe_dump(exp))
+    r = run_cli("run", cfg, "--cache-dir", tmp_path / "cache", cwd=tmp_path)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    (line,) = r.stderr.strip().splitlines()
+    assert "none of the 3 times" in line and "3 fail max_sun_altitude_deg -8" in line
+    assert not list((tmp_path / "cache").glob("transfer/*.h5"))

@@ -46,6 +46,37 @@ def test_run_succeeds_and_writes_results(ci_run):
         assert (out / "figures" / f"{fig}.png").stat().st_size > 10_000
 
 
+def test_results_and_cache_files_follow_the_umask(ci_run):
+    """Published results and cache files get the modes ``mkdir`` and ``open`` would give
+    (temporary folders and files are private until renamed into place)."""
+    from moonshine.cache import default_mode
+
+    work, first, _ = ci_run
+    assert first.returncode == 0, first.stderr
+    assert (work / "results" / "ci-small").stat().st_mode & 0o777 == default_mode(0o777)
+    for path in (work / "cache").glob("*/*.h5"):
+        assert path.stat().st_mode & 0o777 == default_mode(0o666), path
+
+
+def test_an_output_dir_holding_other_files_is_refused_before_any_work(tmp_path):
+    """Publishing swaps the whole results folder: a folder of the user's own files is
+    refused (one line, exit 2) before any stage runs, and left as it was."""
+    import yaml
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "thesis.txt").write_text("years of work")
+    exp = yaml.safe_load(CONFIG.read_text())
+    exp["output"] = {"dir": str(mine)}
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(yaml.safe_dump(exp))
+    r = run_cli("run", cfg, "--cache-dir", tmp_path / "cache", cwd=tmp_path)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+    assert "output.dir" in r.stderr and "Traceback" not in r.stderr
+    assert [p.name for p in mine.iterdir()] == ["thesis.txt"]
+    assert not list((tmp_path / "cache").glob("*/*.h5"))
+
+
 def test_second_run_is_all_cache_hits(ci_run):
     _, _, second = ci_run
     assert second.returncode == 0, second.stderr

@@ -142,7 +142,7 @@ def test_plan_command_writes_schedule_and_comparison(tmp_path):
     cache = tmp_path / "cache"
     out = run_cli("plan", path, "--cache-dir", cache, "--quiet")
     assert out.returncode == 0, out.stderr
-    folder = tmp_path / "results" / "plan-test"
+    folder = tmp_path / "results" / "plan-test-plan"  # beside the run's results
     m = json.loads((folder / "metrics.json").read_text())
     variants = [r["variant"] for r in m["runs"]]
     assert variants == ["planned", "random", "random", "random", "uniform"]
