@@ -295,12 +295,19 @@ def _split(ne, k, n_bands):
     return replace(ne, Aty=ne.Aty[:, sl], yty=ne.yty[sl], sigma=ne.sigma[sl])
 
 
-def solve(ne, grid, rec):
+def solve_steps(rec, n_bands):
+    """Progress steps of one :func:`solve` on ``n_bands`` bands: the Gaussian posterior,
+    then (sparse prior) ``max_iter`` IRLS iterations, per band."""
+    return n_bands * (1 + (rec.max_iter if rec.prior == "sparse" else 0))
+
+
+def solve(ne, grid, rec, tick=None):
     """Posterior mean, std and diagnostics for one set of normal equations.
 
     Gaussian prior: exact posterior mean and std.  Sparse prior: the MAP by IRLS,
     warm-started from the Gaussian posterior; its ``x_std`` is that Gaussian
-    posterior's (the sparse posterior has no closed form).
+    posterior's (the sparse posterior has no closed form).  ``tick(n)`` counts
+    :func:`solve_steps` steps.
     """
     from .inference import operators as op
     from .inference.gaussian import gaussian_posterior
@@ -319,11 +326,13 @@ def solve(ne, grid, rec):
         diag = {"gaussian_strength": g.strength,
                 "strength_method": "type-II maximum likelihood (evidence)"
                 if rec.strength == "auto" else "fixed"}
+    if tick:
+        tick(ne.n_bands)
     if rec.prior == "gaussian":
         return g.mean, g.std, {**diag, "strength": g.strength}
     sm = (op.sparse_map_cg if streamed else sparse_map)(
         ne, D, w, rec.strength, p=rec.exponent, gaussian=g, tol=rec.tol,
-        max_iter=rec.max_iter, auto_rule=rec.sparse_auto)
+        max_iter=rec.max_iter, auto_rule=rec.sparse_auto, progress=tick)
     diag.update(strength=sm.strength, iterations=sm.iterations.tolist(),
                 converged=sm.converged.tolist(), objective=[list(map(float, j))
                                                             for j in sm.objective])
@@ -346,9 +355,8 @@ def _solve_levels(A, y_levels, sigma_levels, grid, rec, bar, executor=None):
     x_std = np.empty_like(x_hat)
     diags = []
     for k in range(n_levels):
-        x_hat[k], x_std[k], d = solve(_split(ne_all, k, n_bands), grid, rec)
+        x_hat[k], x_std[k], d = solve(_split(ne_all, k, n_bands), grid, rec, bar.update)
         diags.append(d)
-        bar.update()
     return x_hat, x_std, diags
 
 
@@ -441,11 +449,10 @@ def _solve_marginalized(tr, ob, y_levels, sigma_levels, grid, rec, covs, bar, po
                         factors[id(cov)] = covariance_factor(cov["sigma_t"])
                 ne = persistent_normal_equations(A, y_levels[k, b], bins, ob["bin_day"][:],
                                                  sigma_levels[k, b], factors[id(cov)], rho)
-            xb, sb, d = solve(ne, grid, rec)
+            xb, sb, d = solve(ne, grid, rec, bar.update)
             x_hat[k, b], x_std[k, b] = xb[0], sb[0]
             d_k.append(d)
         diags.append(merge_band_diagnostics(d_k))
-        bar.update()
     return x_hat, x_std, diags
 
 
@@ -528,7 +535,8 @@ def reconstruct_stage(ctx, out):
     variants = ["plain"]
     if rec.marginalize is not None:  # the config ensures scene.clouds
         variants = ["marginalized", "iid", "baseline"]
-    bar = ctx.progress("reconstruct", n_levels * len(variants), unit="solves")
+    bar = ctx.progress("reconstruct", n_levels * len(variants) * solve_steps(rec, n_bands),
+                       unit="steps")
     results = {}
     if rec.marginalize is not None:
         with ThreadPoolExecutor(2) as pool:

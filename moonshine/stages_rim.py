@@ -148,7 +148,9 @@ def rim_reconstruct_stage(ctx, out):
     y_r = ob["y_realizations"][:]
     n_more, n_levels = y_r.shape[:2]
     sigma = np.tile(ob["sigma_levels"][:], (n_more, 1))
-    bar = ctx.progress("realizations", n_more * n_levels, unit="solves")
+    bar = ctx.progress("realizations",
+                       n_more * n_levels * S.solve_steps(exp.reconstruction, y_r.shape[2]),
+                       unit="steps")
     x_hat, _, diags = S._solve_levels(ctx.inputs["transfer"]["A"],
                                       y_r.reshape((n_more * n_levels,) + y_r.shape[2:]), sigma,
                                       exp.grid.build(), exp.reconstruction, bar, ctx.executor)

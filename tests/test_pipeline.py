@@ -77,6 +77,31 @@ def test_an_output_dir_holding_other_files_is_refused_before_any_work(tmp_path):
     assert not list((tmp_path / "cache").glob("*/*.h5"))
 
 
+def test_every_progress_bar_ends_at_its_total(tmp_path):
+    """Each stage's bar counts to exactly its total (the reconstruction's in Gaussian and
+    IRLS steps, converged bands counting the iterations they did not need)."""
+    from moonshine import config, pipeline
+
+    bars = []
+
+    class Bar:
+        def __init__(self, desc, total, **kw):
+            self.desc, self.total, self.n = desc, total, 0
+            bars.append(self)
+
+        def update(self, n=1):
+            self.n += n
+
+        def close(self):
+            pass
+
+    pipeline.run(config.load(CONFIG), tmp_path / "cache", progress=Bar)
+    assert {b.desc for b in bars} >= {"ephemeris", "transfer", "reconstruct"}
+    assert [(b.desc, b.n) for b in bars] == [(b.desc, b.total) for b in bars]
+    (rec,) = [b for b in bars if b.desc == "reconstruct"]
+    assert rec.total == 1 + 30  # one band: the Gaussian step, then max_iter IRLS steps
+
+
 def test_second_run_is_all_cache_hits(ci_run):
     _, _, second = ci_run
     assert second.returncode == 0, second.stderr

@@ -883,7 +883,7 @@ def sparse_map_cg(ne, D, w, strength="auto", *, p=DEFAULT_EXPONENT, eps=None,
                   eps_rel=DEFAULT_EPS_REL, gaussian=None, gaussian_strength="auto",
                   ridge=DEFAULT_RIDGE, tol=1e-6, max_iter=100, search_iter=10,
                   auto_rule="discrepancy", rank=DEFAULT_RANK, rtol=1e-8,
-                  maxiter=DEFAULT_MAXITER, seed=0):
+                  maxiter=DEFAULT_MAXITER, seed=0, progress=None):
     """:func:`.sparse.sparse_map` on :class:`StreamedNormalEquations` (same arguments and
     result, plus ``rank``, ``rtol``, ``maxiter`` of the inner CG solves)."""
     Q = gaussian_precision(D, w)
@@ -895,7 +895,7 @@ def sparse_map_cg(ne, D, w, strength="auto", *, p=DEFAULT_EXPONENT, eps=None,
     out = band_maps(ne, D, w, Q, strength, p, eps, eps_rel, gaussian, tol, max_iter,
                     search_iter, auto_rule, lambda b, eps_b: _BandIRLSCG(
                         ne, b, D, w, p, eps_b, r, gaussian.mean[b], rank, rtol, maxiter,
-                        seed))
+                        seed), progress)
     irls = out.pop("irls")
     return CGSparseMAP(**out, gaussian=gaussian, cg_iterations=[i.cg_iterations for i in irls],
                        products=ne.AtA.passes - products0)

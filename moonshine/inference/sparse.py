@@ -164,16 +164,20 @@ class _BandIRLS:
         L = sl.cholesky(M, lower=True, overwrite_a=True, check_finite=False)
         return sl.cho_solve((L, True), self.ne.Aty[:, self.b], check_finite=False)
 
-    def run(self, x, beta, tol, max_iter):
+    def run(self, x, beta, tol, max_iter, progress=None):
         """Iterate from ``x`` until the relative objective decrease is below ``tol``.
 
-        Returns ``(x, objectives, iterations, converged)``.
+        ``progress(n)`` is told of each iteration, and of the ones left at convergence
+        (``max_iter`` in all).  Returns ``(x, objectives, iterations, converged)``.
         """
+        tick = progress or (lambda n=1: None)
         J = [self.objective(x, beta)]
         for k in range(1, max_iter + 1):
             x = self.step(x, beta)
             J.append(self.objective(x, beta))
+            tick(1)
             if J[-2] - J[-1] <= tol * abs(J[-1]):  # tol < 0: run max_iter steps
+                tick(max_iter - k)
                 return x, np.array(J), k, True
         return x, np.array(J), max_iter, False
 
@@ -215,7 +219,7 @@ def discrepancy_beta(irls, x0, beta0, target, search_iter=10, max_bracket=8, xto
 def sparse_map(ne, D, w, strength="auto", *, p=DEFAULT_EXPONENT, eps=None,
                eps_rel=DEFAULT_EPS_REL, gaussian=None, gaussian_strength="auto",
                ridge=DEFAULT_RIDGE, tol=1e-6, max_iter=100, search_iter=10,
-               auto_rule="discrepancy"):
+               auto_rule="discrepancy", progress=None):
     """MAP map under the sparse prior ``sum w |D x|^p`` by MM-IRLS (module docstring).
 
     ``ne``: :class:`.gaussian.NormalEquations`; ``(D, w)``: grid differences;
@@ -229,7 +233,8 @@ def sparse_map(ne, D, w, strength="auto", *, p=DEFAULT_EXPONENT, eps=None,
     ``gaussian``: a precomputed :class:`GaussianPosterior` used as warm start
     (else computed with ``gaussian_strength``); ``tol``: stop when the objective
     decreases by less than ``tol * |J|`` in one iteration (``tol < 0``: always run
-    ``max_iter`` iterations); ``max_iter``: cap.
+    ``max_iter`` iterations); ``max_iter``: cap; ``progress(n)``: told of
+    ``max_iter`` steps per band (:meth:`_BandIRLS.run`).
     Returns :class:`SparseMAP`.
     """
     Q = gaussian_precision(D, w)
@@ -238,12 +243,12 @@ def sparse_map(ne, D, w, strength="auto", *, p=DEFAULT_EXPONENT, eps=None,
     r = _ridge(D, w, ridge)
     out = band_maps(ne, D, w, Q, strength, p, eps, eps_rel, gaussian, tol, max_iter,
                     search_iter, auto_rule, lambda b, eps_b: _BandIRLS(
-                        ne, b, D, w, p, eps_b, r, gaussian.mean[b]))
+                        ne, b, D, w, p, eps_b, r, gaussian.mean[b]), progress)
     return SparseMAP(**{k: v for k, v in out.items() if k != "irls"}, gaussian=gaussian)
 
 
 def band_maps(ne, D, w, Q, strength, p, eps, eps_rel, gaussian, tol, max_iter, search_iter,
-              auto_rule, irls_of):
+              auto_rule, irls_of, progress=None):
     """The per-band strength choice and IRLS run shared by :func:`sparse_map` and the
     streamed solver; ``irls_of(b, eps_b)`` makes band ``b``'s iteration.  Returns the
     :class:`SparseMAP` fields (without ``gaussian``) and the iterations (``irls``)."""
@@ -277,7 +282,7 @@ def band_maps(ne, D, w, Q, strength, p, eps, eps_rel, gaussian, tol, max_iter, s
                                   "using the Gaussian-matched strength", stacklevel=3)
                 else:
                     beta = found
-        x, J, k, conv = irls.run(start, beta, tol, max_iter)
+        x, J, k, conv = irls.run(start, beta, tol, max_iter, progress)
         for key, v in zip(out, (x, beta, J, k, conv, history, irls), strict=True):
             out[key].append(v)
     beta = np.array(out["beta"])
