@@ -58,19 +58,182 @@ BAD = [
     ("numeric sigma_t over the memory budget", lambda d: d.update(
         scene={"clouds": {}}, reconstruction={"memory_budget_gb": 1e-6, "marginalize": {
             "sigma_t": 0.05}}), "reconstruction.marginalize"),
+    # A name of only dots would make results/<name> the results folder or its parent.
+    ("name ..", lambda d: d.update(name=".."), "name: '..' must not be only dots"),
+    ("name .", lambda d: d.update(name="."), "name: '.' must not be only dots"),
+    # Sculpture settings that used to pass validate and fail in the run.
+    ("sculpture unknown prior", lambda d: d.update(kind="sculpture", sculpture={
+        "priors": ["laplace"]}), "sculpture.priors[0]: 'laplace' must be one of gaussian, sparse"),
+    ("sculpture no prior", lambda d: d.update(kind="sculpture", sculpture={"priors": []}),
+     "sculpture.priors"),
+    ("sculpture nside 3", lambda d: d.update(kind="sculpture", sculpture={
+        "grid": {"nside": 3}}), "sculpture.grid.nside: 3 must be a power of two"),
+    ("sculpture camera nside 6", lambda d: d.update(kind="sculpture", sculpture={
+        "sphere": {"camera_nside": 6}}), "sculpture.sphere.camera_nside"),
+    ("sculpture supersample 3", lambda d: d.update(kind="sculpture", sculpture={
+        "coded": {"supersample": 3}}), "sculpture.coded.supersample"),
+    ("sculpture faces 3", lambda d: d.update(kind="sculpture", sculpture={
+        "coded": {"faces": 3}}), "sculpture.coded.faces: 3 must be one of 1, 2, 6"),
+    ("sculpture no scenes", lambda d: d.update(kind="sculpture", sculpture={"scenes": []}),
+     "sculpture.scenes"),
+    ("sculpture radius range reversed", lambda d: d.update(kind="sculpture", sculpture={
+        "complex": {"radius_range": [0.6, 0.2]}}), "sculpture.complex.radius_range"),
+    ("sculpture latlon grid", lambda d: d.update(kind="sculpture", sculpture={
+        "grid": {"kind": "latlon"}}), "sculpture.grid.kind"),
+    ("sculpture strength", lambda d: d.update(kind="sculpture", sculpture={"strength": "big"}),
+     "sculpture.strength"),
+    # Input files are looked for before the run, relative to the config file's folder.
+    ("missing truth file", lambda d: d.update(scene={"truth": {"file": "nothere.png"}}),
+     "scene.truth.file: 'nothere.png' does not exist"),
+    ("missing photometry file", lambda d: d.update(
+        kind="planet", target={"body": "mars"}, observations={"file": "nothere.csv"},
+        scene={"body": "mars", "brdf": {"model": "minnaert"}, "truth": {"uniform": 0.25}}),
+     "observations.file: 'nothere.csv' does not exist"),
+    ("photometry file is a folder", lambda d: d.update(
+        kind="planet", target={"body": "mars"}, observations={"file": "."},
+        scene={"body": "mars", "brdf": {"model": "minnaert"}, "truth": {"uniform": 0.25}}),
+     "observations.file: '.' is not a file"),
+    ("missing times file", lambda d: d.update(time={"times_file": "nothere.csv"}),
+     "time.times_file: 'nothere.csv' does not exist"),
+    ("realizations of a photometry file", lambda d: d.update(
+        kind="planet", target={"body": "mars"}, observations={"file": "nothere.csv"},
+        noise={"realizations": 2},
+        scene={"body": "mars", "brdf": {"model": "minnaert"}, "truth": {"uniform": 0.25}}),
+     "does not apply to observations.file"),
+    # Booleans and quoted numbers are not numbers (pydantic alone would read true as 1).
+    ("boolean n_lon", lambda d: d["grid"].update(n_lon=True),
+     "grid.n_lon: True must be a whole number"),
+    ("quoted n_lon", lambda d: d["grid"].update(n_lon="24"),
+     "grid.n_lon: '24' must be a whole number, written without quotes"),
+    ("boolean seed", lambda d: d.update(noise={"seed": False}),
+     "noise.seed: False must be a whole number"),
+    ("boolean latitude", lambda d: d.update(observer={"lat_deg": True, "lon_deg": 0}),
+     "observer.lat_deg: True must be a number"),
+    ("quoted memory budget", lambda d: d.update(reconstruction={"memory_budget_gb": "4"}),
+     "reconstruction.memory_budget_gb: '4' must be a number, written without quotes"),
+    ("boolean brdf parameter", lambda d: d.update(scene={"brdf": {"model": "minnaert",
+                                                                   "params": {"k": True}}}),
+     "scene.brdf.params.k"),
 ]
+
+
+def _assert_refused(tmp_path, cfg, field):
+    """The CLI's answer to a bad config: one line naming ``field``, exit 2, nothing written."""
+    r = run_cli("simulate", cfg, "--cache-dir", tmp_path / "cache", cwd=tmp_path)
+    assert r.returncode == 2, r.stdout + r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert field in lines[0], lines[0]
+    assert not (tmp_path / "cache").exists() and not (tmp_path / "results").exists()
+    return lines[0]
 
 
 @pytest.mark.parametrize("label, edit, field", BAD, ids=[b[0] for b in BAD])
 def test_bad_input_is_one_line_exit_2_nothing_written(tmp_path, label, edit, field):
     cfg = tmp_path / "bad.yaml"
     cfg.write_text(yaml.safe_dump(_with(cfg, edit)))
-    r = run_cli("simulate", cfg, "--cache-dir", tmp_path / "cache", cwd=tmp_path)
-    assert r.returncode == 2
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in r.stderr
-    assert field in lines[0]
-    assert not (tmp_path / "cache").exists() and not (tmp_path / "results").exists()
+    _assert_refused(tmp_path, cfg, field)
+
+
+GOOD_TEXT = """name: t
+kind: earthshine
+observer: {site: boston}
+time: {start: "2010-02-20T00:00:00Z", stop: 2010-02-21T00:00:00Z, step: 30min}
+grid: {kind: latlon, n_lon: 12, n_lat: 6}
+"""
+
+
+@pytest.mark.parametrize("text, line, key, first", [
+    ("noise: {psnr_db: 50}\nnoise: {psnr_db: 40}\n", 7, "noise", 6),
+    ("noise:\n  psnr_db: 50\n  psnr_db: 40\n", 8, "psnr_db", 7),
+    ("grid: {kind: latlon, n_lon: 24, n_lat: 12}\n", 6, "grid", 5),
+    ("noise: {seed: 1, seed: 2}\n", 6, "seed", 6),
+])
+def test_duplicate_keys_are_refused_with_their_line(tmp_path, text, line, key, first):
+    """YAML 1.1 lets the last of two equal keys win silently; the config refuses them."""
+    cfg = tmp_path / "dup.yaml"
+    cfg.write_text(GOOD_TEXT + text)
+    _assert_refused(tmp_path, cfg, f"dup.yaml: line {line}: not valid YAML (duplicate key "
+                                   f"{key!r}, first given on line {first}")
+
+
+@pytest.mark.parametrize("text, section, value", [
+    ("reconstruction: {strength: 1e-5}", "reconstruction.strength", 1e-5),
+    ("reconstruction: {strength: 1E-5, tol: 5e-3}", "reconstruction.tol", 5e-3),
+    ("noise: {psnr_db: 6e1}", "noise.psnr_db", 60.0),
+    ("noise: {psnr_db: [2e1, 4.0e1, 6E+1]}", "noise.psnr_db", [20.0, 40.0, 60.0]),
+    ("reconstruction: {memory_budget_gb: 1e1}", "reconstruction.memory_budget_gb", 10.0),
+    ("observability: {max_illuminated_fraction: 8.5e-1}",
+     "observability.max_illuminated_fraction", 0.85),
+    ("scene: {clouds: {length_km: 1.5e3, seed: 3}}", "scene.clouds.length_km", 1500.0),
+])
+def test_scientific_notation_is_a_number(tmp_path, text, section, value):
+    """YAML 1.2 floats (``1e-5``, ``6e1``) are numbers, not the strings of YAML 1.1."""
+    cfg = tmp_path / "sci.yaml"
+    cfg.write_text(GOOD_TEXT + text + "\n")
+    exp = config.load(cfg)
+    got = exp
+    for part in section.split("."):
+        got = getattr(got, part)
+    assert got == pytest.approx(value) and not isinstance(got, str)
+    r = run_cli("validate", cfg, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+
+
+def test_yaml_loader_leaves_strings_alone():
+    data = config.read_yaml("""
+a: 2010-02-20T00:00:00Z
+b: 3min
+c: auto
+d: earth-rim-0.4
+e: "1e-5"
+f: 1e-5min
+g: 315nm
+h: -2E+3
+i: 1.5
+j: 7
+""")
+    assert data["a"].isoformat() == "2010-02-20T00:00:00+00:00"
+    assert [data[k] for k in "bcdefg"] == ["3min", "auto", "earth-rim-0.4", "1e-5", "1e-5min",
+                                          "315nm"]
+    assert (data["h"], data["i"], data["j"]) == (-2000.0, 1.5, 7)
+    assert isinstance(data["j"], int)
+
+
+def test_merge_keys_may_be_overridden():
+    data = config.read_yaml("base: &b {n_lon: 12, n_lat: 6}\ngrid: {<<: *b, n_lon: 24}\n")
+    assert data["grid"] == {"n_lon": 24, "n_lat": 6}
+
+
+def test_input_files_resolve_from_the_config_folder(tmp_path):
+    """Relative truth, photometry and times files are found beside the config (as the run
+    finds them), whatever the working directory."""
+    folder = tmp_path / "exp"
+    folder.mkdir()
+    (folder / "map.png").write_bytes(b"")  # validate checks existence; the run reads it
+    cfg = folder / "t.yaml"
+    cfg.write_text(yaml.safe_dump(_with(cfg, lambda d: d.update(
+        scene={"truth": {"file": "map.png"}}))))
+    assert config.load(cfg).scene.truth.file == "map.png"
+    assert run_cli("validate", cfg, cwd=tmp_path).returncode == 0
+    cfg.write_text(yaml.safe_dump(_with(cfg, lambda d: d.update(
+        scene={"truth": {"file": str(folder / "map.png")}}))))
+    assert run_cli("validate", cfg, cwd=tmp_path).returncode == 0
+    (tmp_path / "elsewhere.png").write_bytes(b"")
+    cfg.write_text(yaml.safe_dump(_with(cfg, lambda d: d.update(
+        scene={"truth": {"file": "elsewhere.png"}}))))
+    with pytest.raises(config.ConfigError, match="scene.truth.file: 'elsewhere.png' does not "
+                                                 "exist .looked for .*exp.elsewhere.png"):
+        config.load(cfg)
+
+
+def test_whole_numbers_may_be_written_as_floats():
+    exp = config.Experiment.model_validate({**GOOD, "grid": {"kind": "latlon", "n_lon": 12.0,
+                                                            "n_lat": 6}})
+    assert exp.grid.n_lon == 12 and isinstance(exp.grid.n_lon, int)
+    with pytest.raises(config.ValidationError):
+        config.Experiment.model_validate({**GOOD, "grid": {"kind": "latlon", "n_lon": 12.5,
+                                                          "n_lat": 6}})
 
 
 @pytest.mark.parametrize("content, needle", [("name: [", "YAML"), (None, "no such file")])

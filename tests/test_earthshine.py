@@ -364,8 +364,13 @@ def test_rows_from_astropy_geometry_match_the_ephemeris_rows(astropy_de421):
     the rows built from moonshine's skyfield ephemeris on three ci-small evenings.  The
     lunar orientation is the IAU model in both (tested against astronomy-engine)."""
     import astropy.units as u
-    from astropy.coordinates import GCRS, ITRS, CartesianRepresentation, EarthLocation
-    from astropy.coordinates import get_body_barycentric
+    from astropy.coordinates import (
+        GCRS,
+        ITRS,
+        CartesianRepresentation,
+        EarthLocation,
+        get_body_barycentric,
+    )
     from astropy.time import Time
 
     from moonshine import ephemeris as E

@@ -58,6 +58,19 @@ def _mutate(data, path, how, value):
     return str(path[0])
 
 
+def _inputs_absolute(data, folder):
+    """Input files named relative to a shipped config, made absolute for its copy elsewhere
+    (the loader checks that they exist, relative to the config file's folder)."""
+    for section, key in (("observations", "file"), ("time", "times_file")):
+        part = data.get(section)
+        if isinstance(part, dict) and isinstance(part.get(key), str):
+            part[key] = str(folder / part[key])
+    truth = (data.get("scene") or {}).get("truth")
+    if isinstance(truth, dict) and isinstance(truth.get("file"), str):
+        truth["file"] = str(folder / truth["file"])
+    return data
+
+
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
 def test_fuzzed_configs_fail_cleanly(path, tmp_path):
     base = yaml.safe_load(path.read_text())
@@ -68,7 +81,7 @@ def test_fuzzed_configs_fail_cleanly(path, tmp_path):
               suppress_health_check=[HealthCheck.function_scoped_fixture])
     @given(st.sampled_from(paths), st.sampled_from(["replace", "remove", "extra"]), BAD_VALUES)
     def case(field, how, value):
-        data = yaml.safe_load(path.read_text())
+        data = _inputs_absolute(yaml.safe_load(path.read_text()), path.parent)
         named = _mutate(data, field, how, value)
         f = tmp_path / path.name
         f.write_text(yaml.safe_dump(data, allow_unicode=True))
