@@ -57,28 +57,73 @@ def _describe_stage(rec):
     return line
 
 
-def _run(config, cache_dir, until, force, quiet, verbose, scheduler="local"):
+class _LogFormat(logging.Formatter):
+    """``moonshine: message`` for -v's INFO lines, ``warning: message`` above."""
+
+    def format(self, record):
+        msg = record.getMessage()
+        return f"moonshine: {msg}" if record.levelno < logging.WARNING else \
+            f"{record.levelname.lower()}: {msg}"
+
+
+def _configure_logging(verbose):
+    """The ``moonshine`` logger on stderr: INFO with -v, else warnings only."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_LogFormat())
+    log = logging.getLogger("moonshine")
+    log.handlers[:] = [handler]
+    log.propagate = False
+    log.setLevel(logging.INFO if verbose else logging.WARNING)
+    return log
+
+
+def _until(exp, until, command, default=None):
+    """The stage to stop after: ``--until`` if given (checked), else ``default``."""
+    from .pipeline import CHAINS
+
+    names = CHAINS[exp.kind]
+    if until is None and default is not None and default not in names:
+        _fail(f"{command} does not apply to kind {exp.kind} (its stages: "
+              f"{', '.join(names)}); use moonshine run")
+    until = until if until is not None else default
+    if until is not None and until not in names:
+        _fail(f"--until: {until!r} is not a stage of kind {exp.kind} (its stages: "
+              f"{', '.join(names)})")
+    return until
+
+
+def _run(config, cache_dir, until, force, quiet, verbose, scheduler="local", command="run",
+         default_until=None):
     from .cache import CacheError
+    from .executor import SchedulerError, get_executor, parse_spec
     from .pipeline import run
 
     exp = _load(config)
+    until = _until(exp, until, command, default_until)
+    try:
+        parse_spec(scheduler)
+    except SchedulerError as e:
+        _fail(f"--scheduler {e.spec!r}: {e.reason}")
     warnings.formatwarning = lambda msg, cat, *a, **k: f"warning: {msg}\n"
-    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
-                        format="%(levelname)s: %(message)s", stream=sys.stderr)
-    if not verbose:  # dask.distributed logs every worker start and stop at INFO
-        logging.getLogger("distributed").setLevel(logging.WARNING)
+    log = _configure_logging(verbose)
+    # dask.distributed logs every worker start and stop at INFO: only with -v.
+    dask_level = logging.INFO if verbose else logging.ERROR if quiet else logging.WARNING
 
     def summary(rec):
+        log.info("%s: %s in %.2f s (key %s) -> %s", rec["name"],
+                 "computed" if rec.get("computed") else "cached", rec["seconds"],
+                 (rec.get("key") or "-")[:16], rec["path"])
         if not quiet:
             click.echo(_describe_stage(rec))
 
-    from .executor import get_executor
-
     try:
-        with get_executor(scheduler) as executor:
+        with get_executor(scheduler, log_level=dask_level) as executor:
+            log.info("executor %s, %d worker(s)", executor.name, executor.n_workers)
             records = run(exp, cache_dir, until=until, force=force,
                           progress=_progress_factory(quiet), summary=summary,
                           executor=executor)
+    except SchedulerError as e:
+        _fail(f"--scheduler {e.spec!r}: {e.reason}")
     except (CacheError, ValueError) as e:
         _fail(str(e))
     except KeyboardInterrupt:
@@ -103,7 +148,9 @@ def _result_summary(path):
     if "psnr_db" in m and "pearson_r" in m:
         head += f"PSNR {m['psnr_db']:.2f} dB, r = {m['pearson_r']:.3f}"
         if "n_pixels_seen" in m:
-            head += f" over the pixels seen ({m['n_pixels_seen']} of {m['n_pixels']})"
+            head += (f" over the {m['n_pixels_scored']} pixels scored ({m['n_pixels_seen']} "
+                     f"of {m['n_pixels']} seen)" if "n_pixels_scored" in m else
+                     f" over the pixels seen ({m['n_pixels_seen']} of {m['n_pixels']})")
     runs = len(m.get("runs", []))
     return head + (f"; {runs} runs in metrics.json" if runs else "") + "; figures in " + \
         str(Path(path).parent / "figures")
@@ -133,6 +180,15 @@ def _with_common(fn):
 @click.version_option(__version__, prog_name="moonshine")
 def main():
     """moonshine: diffuse reflectance imaging with the Moon, planets and sculptures."""
+    import signal
+
+    # `timeout`, `kill` and batch schedulers stop with SIGTERM: unwind as for Ctrl-C, so
+    # temporary files are removed and completed stages kept.
+    signal.signal(signal.SIGTERM, _terminated)
+
+
+def _terminated(signum, frame):
+    raise KeyboardInterrupt
 
 
 @main.command()
@@ -152,14 +208,15 @@ def simulate(config, cache_dir, force, until, quiet, verbose, scheduler):
     """Run the stages up to the simulated observations."""
     from .pipeline import SIMULATE_UNTIL
 
-    _run(config, cache_dir, until or SIMULATE_UNTIL, force, quiet, verbose, scheduler)
+    _run(config, cache_dir, until, force, quiet, verbose, scheduler, command="simulate",
+         default_until=SIMULATE_UNTIL)
 
 
 @main.command()
 @_with_common
 def reconstruct(config, cache_dir, force, until, quiet, verbose, scheduler):
     """Invert the observations (reusing cached stages), write figures and metrics."""
-    _run(config, cache_dir, until, force, quiet, verbose, scheduler)
+    _run(config, cache_dir, until, force, quiet, verbose, scheduler, command="reconstruct")
 
 
 @main.command(name="run")
@@ -196,9 +253,13 @@ def stages(config, cache_dir):
 def plan_cmd(config, budget, nights, cache_dir, quiet):
     """Choose the K times (or nights) that most reduce the map's posterior uncertainty."""
     from .cache import CacheError
+    from .pipeline import CHAINS
     from .planner import comparison_table, run_plan
 
     exp = _load(config)
+    if "scene" not in CHAINS[exp.kind]:  # the plan scores candidate times' transfer rows
+        _fail(f"plan does not apply to kind {exp.kind} (its stages: "
+              f"{', '.join(CHAINS[exp.kind])}): it chooses observing times; use moonshine run")
     warnings.formatwarning = lambda msg, cat, *a, **k: f"warning: {msg}\n"
     try:
         m = run_plan(exp, cache_dir, budget=budget, nights=nights,
@@ -209,11 +270,11 @@ def plan_cmd(config, budget, nights, cache_dir, quiet):
         click.echo("interrupted: completed stages are kept in the cache", err=True)
         sys.exit(130)
     if not quiet:
-        from .pipeline import results_dir
+        from .pipeline import plan_dir
 
         click.echo(f"{m['criterion']}-optimal plan of {m['budget']} {m['unit']} from "
                    f"{m['n_candidates']} candidates in {m['seconds']['plan']:.1f} s "
-                   f"-> {results_dir(exp)}/schedule.csv")
+                   f"-> {plan_dir(exp)}/schedule.csv")
         click.echo(comparison_table(m["runs"]), nl=False)
 
 
@@ -222,11 +283,13 @@ def plan_cmd(config, budget, nights, cache_dir, quiet):
 @click.option("--runs", is_flag=True, help="One row per entry of `runs` instead.")
 def table(results, runs):
     """Print a markdown table of finished experiments (folders under results/)."""
-    from .tables import results_table, runs_table
+    from .tables import TableError, results_table, runs_table
 
     try:
         click.echo("".join(runs_table(r) for r in results) if runs else results_table(results))
-    except (OSError, ValueError, KeyError) as e:
+    except TableError as e:
+        _fail(str(e))
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
         _fail(f"cannot read results: {e}")
 
 

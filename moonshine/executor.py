@@ -8,9 +8,9 @@ large read-only object to the workers once; pass the handle in ``const``), ``nam
 ``local`` (default)
     this process, tasks one after another; numba and BLAS supply the threads.
 ``local:N``
-    this process, ``N`` threads (for tasks that release the GIL: numpy and BLAS).
+    this process, ``N`` >= 1 threads (for tasks that release the GIL: numpy and BLAS).
 ``dask:local`` / ``dask:local:N``
-    a ``distributed.LocalCluster`` of ``N`` (default 2) single-threaded worker
+    a ``distributed.LocalCluster`` of ``N`` >= 1 (default 2) single-threaded worker
     processes bound to 127.0.0.1, started here and closed on exit.
 ``tcp://host:port``
     an existing Dask scheduler.
@@ -25,10 +25,12 @@ receives the geometry of its times (27 floats per row) and computes its rows on
 the worker; ``A`` itself is never shipped to a worker.
 """
 
+import logging
 import os
+import re
 import threading
 from collections import deque
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -127,48 +129,163 @@ def _windowed(submit, iterable, window, result, cancel):
             cancel(f)
 
 
+#: The spec forms :func:`parse_spec` accepts, for error messages.
+SPEC_FORMS = "local, local:N, dask:local[:N] or tcp://host:port"
+
+#: Seconds to wait for an existing Dask scheduler to answer (distributed's default is 30).
+CONNECT_TIMEOUT = 10.0
+
+_ADDRESS = re.compile(r"(tcp|tls)://(\[[^\]/]+\]|[^:/\[\]\s]+):(\d+)/?")
+
+
+class SchedulerError(ValueError):
+    """A scheduler spec that does not parse, or a scheduler that does not answer.
+
+    ``spec``: the spec as given; ``reason``: what is wrong and what is allowed.
+    """
+
+    def __init__(self, spec, reason):
+        super().__init__(f"scheduler {spec!r}: {reason}")
+        self.spec, self.reason = spec, reason
+
+
+def _count(spec, text):
+    if not re.fullmatch(r"\+?\d+", text.strip()) or int(text) < 1:
+        raise SchedulerError(spec, f"N must be a whole number >= 1, got {text!r} "
+                                   f"(allowed: {SPEC_FORMS})")
+    return int(text)
+
+
 def parse_spec(spec):
-    """``(kind, argument)`` of an executor spec (see the module docstring)."""
-    spec = (spec or "local").strip()
-    if spec == "local" or spec.startswith("local:"):
-        return "local", int(spec.split(":")[1]) if ":" in spec else 1
-    if spec == "dask:local" or spec.startswith("dask:local:"):
-        n = spec.split(":")[2] if spec.count(":") == 2 else 2
-        return "dask-local", int(n)
-    if spec.startswith(("tcp://", "tls://", "ucx://", "inproc://")):
-        return "dask", spec
-    raise ValueError(f"scheduler {spec!r}: expected local, local:N, dask:local, dask:local:N "
-                     "or tcp://host:port")
+    """``(kind, argument)`` of an executor spec (see the module docstring).
+
+    Raises :class:`SchedulerError` (a ``ValueError``) naming the spec and the allowed forms.
+    """
+    text = "local" if spec is None else str(spec).strip()
+    if text == "local":
+        return "local", 1
+    if text.startswith("local:"):
+        return "local", _count(spec, text[len("local:"):])
+    if text == "dask:local":
+        return "dask-local", 2
+    if text.startswith("dask:local:"):
+        return "dask-local", _count(spec, text[len("dask:local:"):])
+    if text.startswith(("tcp://", "tls://")):
+        m = _ADDRESS.fullmatch(text)
+        if not m or not 1 <= int(m[3]) <= 65535:
+            raise SchedulerError(spec, "a Dask scheduler address is tcp://host:port with a "
+                                       f"port 1-65535 (allowed: {SPEC_FORMS})")
+        return "dask", text.rstrip("/")
+    if text.startswith(("ucx://", "inproc://")):
+        return "dask", text
+    raise SchedulerError(spec, f"expected {SPEC_FORMS} (N >= 1)")
+
+
+def _probe(address, timeout):
+    """Fail fast, with a reason, when no Dask scheduler answers at a tcp/tls address.
+
+    distributed retries a refused connection until its timeout and waits without one
+    for the handshake of a server that accepts but never speaks.  A Dask scheduler
+    writes its handshake first, so on ``tcp://`` the first bytes must come within
+    ``timeout``; on ``tls://`` the client speaks first and only the connection is tried.
+    """
+    import socket
+
+    m = _ADDRESS.fullmatch(address)
+    if not m:
+        return
+    host, port = m[2].strip("[]"), int(m[3])
+    try:
+        with socket.create_connection((host, port), timeout=timeout) as sock:
+            if m[1] == "tcp" and not sock.recv(1):
+                raise SchedulerError(address, "the server there closed the connection: "
+                                              "not a Dask scheduler")
+    except socket.gaierror:
+        raise SchedulerError(address, f"unknown host {host!r}") from None
+    except TimeoutError:
+        raise SchedulerError(address, f"no Dask scheduler answered within {timeout:g} s")\
+            from None
+    except OSError as e:
+        raise SchedulerError(address, f"cannot connect ({e.strerror or e}); is a Dask "
+                                      "scheduler running there?") from None
+
+
+def _set_dask_log_level(level):
+    """``distributed``'s loggers in this process to ``level`` or above (their children
+    included: some set a level of their own)."""
+    logging.getLogger("distributed").setLevel(level)
+    for name, logger in list(logging.root.manager.loggerDict.items()):
+        if (name.startswith("distributed.") and isinstance(logger, logging.Logger)
+                and logger.level != logging.NOTSET and logger.level < level):
+            logger.setLevel(level)
 
 
 @contextmanager
-def get_executor(spec="local", *, threads_per_worker=1, memory_limit="auto"):
+def _dask_log_env(level):
+    """Worker processes read their log level from the environment when they import
+    ``distributed``: set it for the processes started inside the block."""
+    if level is None:
+        yield
+        return
+    name = logging.getLevelName(level).lower()
+    quieter = logging.getLevelName(max(level, logging.WARNING)).lower()
+    key, old = "DASK_DISTRIBUTED__LOGGING", os.environ.get("DASK_DISTRIBUTED__LOGGING")
+    os.environ[key] = repr({"distributed": name, "distributed.client": quieter,
+                            "distributed.gc": quieter})
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = old
+
+
+@contextmanager
+def get_executor(spec="local", *, threads_per_worker=1, memory_limit="auto", log_level=None,
+                 connect_timeout=CONNECT_TIMEOUT):
     """An executor for ``spec`` (module docstring); closes what it started on exit.
 
     ``dask:local`` starts worker *processes* (``processes=True``), one thread each by
-    default, every socket on 127.0.0.1, no dashboard.  Workers inherit this
+    default, every socket on 127.0.0.1, no dashboard (the scheduler's HTTP routes on a
+    free port).  Workers inherit this
     environment, with ``NUMBA_NUM_THREADS`` set to ``threads_per_worker`` so that
     numba kernels do not oversubscribe the cores (Dask's nanny already sets one BLAS
-    thread per worker).
+    thread per worker).  ``log_level`` (e.g. ``logging.WARNING``): the least level
+    ``distributed`` logs, here and in the workers (None: distributed's defaults).
+    ``tcp://host:port``: :class:`SchedulerError` if nothing answers within
+    ``connect_timeout`` seconds (at once if the port is closed).
     """
     kind, arg = parse_spec(spec)
-    if kind == "local":
-        ex = LocalExecutor(arg)
-    else:
-        from distributed import Client, LocalCluster
-
-        if kind == "dask-local":
-            cluster = LocalCluster(n_workers=arg, threads_per_worker=threads_per_worker,
-                                   processes=True, host="127.0.0.1", dashboard_address=None,
-                                   memory_limit=memory_limit,
-                                   env={"NUMBA_NUM_THREADS": str(threads_per_worker)})
-            ex = DaskExecutor(Client(cluster), cluster, name=f"dask:local:{arg}")
+    with ExitStack() as stack:
+        if kind == "local":
+            ex = LocalExecutor(arg)
         else:
-            ex = DaskExecutor(Client(arg), name=arg)
-    try:
+            if kind == "dask":
+                _probe(arg, connect_timeout)
+            from distributed import Client, LocalCluster
+
+            if log_level is not None:
+                _set_dask_log_level(log_level)
+            stack.enter_context(_dask_log_env(log_level))  # also for workers restarted later
+            if kind == "dask-local":
+                cluster = LocalCluster(
+                    n_workers=arg, threads_per_worker=threads_per_worker, processes=True,
+                    host="127.0.0.1", dashboard_address=None, memory_limit=memory_limit,
+                    silence_logs=log_level or logging.WARNING,
+                    scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+                    env={"NUMBA_NUM_THREADS": str(threads_per_worker)})
+                ex = DaskExecutor(Client(cluster), cluster, name=f"dask:local:{arg}")
+            else:
+                try:
+                    client = Client(arg, timeout=connect_timeout)
+                except OSError as e:  # TimeoutError included
+                    reason = (str(e).strip() or type(e).__name__).splitlines()[0]
+                    raise SchedulerError(arg, f"no Dask scheduler answered within "
+                                              f"{connect_timeout:g} s ({reason})") from None
+                ex = DaskExecutor(client, name=arg)
+        stack.callback(ex.close)
         yield ex
-    finally:
-        ex.close()
 
 
 # --- transfer rows on workers ------------------------------------------------------------

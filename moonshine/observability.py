@@ -50,15 +50,18 @@ def night_bins(jd, mask, max_gap_days, site=None):
     return bins
 
 
-def require_observable(obs_attrs, n_kept, limits):
+def require_observable(obs_attrs, n_kept, exp):
     """Raise a one-line ``ValueError`` when no instant passed the limits.
 
     ``obs_attrs``: the observability stage's attributes (``n_<reason>`` counts);
-    ``limits``: the resolved observability settings.  The message counts each reason
-    against the config field that decides it.
+    ``exp``: the experiment, for its observability limits.  The message counts each
+    reason against the config field that decides it.
     """
     if n_kept:
         return
+    if "n_target_low" not in obs_attrs:  # an exoplanet: only the star hides it
+        raise ValueError("no observable time: the planet is behind its star throughout")
+    limits = exp.resolved_observability()
     n = {word: int(obs_attrs[f"n_{word}"]) for word in REASONS.values()}
     fields = {"target_low": f"min_target_altitude_deg {limits.min_target_altitude_deg:g}",
               "sun_high": f"max_sun_altitude_deg {limits.max_sun_altitude_deg:g}",

@@ -219,6 +219,8 @@ def run(exp, cache_dir, until=None, force=False, progress=None, summary=None, ex
             records.append({**row, "seconds": 0.0})
             continue
         st = get_stage(exp.kind, name)
+        log.info("%s: %s (key %s)%s", name, row["status"], row["key"][:16],
+                 ", --force" if force else "")
         inputs = Inputs({u: paths[u] for u in st.upstream})
         ctx = Context(exp, inputs, progress, keys, results_dir(exp), name, executor)
         t0 = time.perf_counter()

@@ -166,7 +166,7 @@ def transfer_stage(ctx, out):
     eph, obs = ctx.inputs["ephemeris"], ctx.inputs["observability"]
     grid = exp.grid.build()
     idx = np.flatnonzero(obs["mask"][:])
-    observability.require_observable(obs.attrs, len(idx), exp.resolved_observability())
+    observability.require_observable(obs.attrs, len(idx), exp)
     build = _planet_transfer if exp.kind == "planet" else _earthshine_transfer
     time_index = build(ctx, out, eph, idx, grid)
     if len(time_index) == 0:

@@ -230,7 +230,7 @@ def planet_transfer_stage(ctx, out):
     eph, obs = ctx.inputs["ephemeris"], ctx.inputs["observability"]
     grid = exp.grid.build()
     plausible = np.flatnonzero(obs["mask"][:])
-    S.observability.require_observable(obs.attrs, len(plausible), exp.resolved_observability())
+    S.observability.require_observable(obs.attrs, len(plausible), exp)
     n_real = realizations(exp)
     # One entry per (sampling, realization), sampling-major: entry 0 is the first
     # sampling's realization 0 (the single-realization experiment).

@@ -4,12 +4,44 @@ import json
 from pathlib import Path
 
 COLUMNS = (("experiment", None), ("observations", "n_observations"),
-           ("nights", "n_nights"), ("pixels seen", "n_pixels_seen"),
-           ("PSNR seen (dB)", "psnr_db"), ("r seen", "pearson_r"), ("SSIM seen", "ssim"),
-           ("PSNR all (dB)", "all_pixels.psnr_db"), ("r all", "all_pixels.pearson_r"))
+           ("nights", "n_nights"), ("pixels seen / scored", "n_pixels_seen n_pixels_scored"),
+           ("PSNR scored (dB)", "psnr_db"), ("r scored", "pearson_r"),
+           ("SSIM scored", "ssim"), ("PSNR all (dB)", "all_pixels.psnr_db"),
+           ("r all", "all_pixels.pearson_r"))
+
+
+class TableError(ValueError):
+    """A results folder whose ``metrics.json`` is missing, unreadable or not metrics."""
+
+
+def read_metrics(results_dir):
+    """The JSON object in ``<results_dir>/metrics.json``; :class:`TableError` naming the
+    file otherwise."""
+    path = Path(results_dir) / "metrics.json"
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise TableError(f"{path}: no such file (is {results_dir} a finished run's results "
+                         "folder?)") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise TableError(f"{path}: cannot read it ({getattr(e, 'strerror', None) or e})") \
+            from None
+    try:
+        m = json.loads(text)
+    except ValueError as e:
+        raise TableError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(m, dict):
+        kind = {list: "an array", str: "a string", bool: "a boolean", int: "a number",
+                float: "a number", type(None): "null"}.get(type(m), type(m).__name__)
+        raise TableError(f"{path}: {kind}, not a JSON object of metrics ({{...}})")
+    return m
 
 
 def _get(m, dotted):
+    """The value at a dotted key; keys joined by spaces give ``"a / b"``."""
+    if " " in dotted:
+        values = [_get(m, k) for k in dotted.split()]
+        return None if all(v is None for v in values) else " / ".join(map(_fmt, values))
     for part in dotted.split("."):
         m = m.get(part) if isinstance(m, dict) else None
     return m
@@ -24,12 +56,17 @@ def _fmt(v):
 def results_table(results_dirs):
     """One row per results folder: counts and the reconstruction's scores.
 
-    "seen" scores cover the pixels the data see (coverage above 1e-3 of its maximum);
-    "all" scores the whole map, the fair comparison between experiments.
+    "scored" covers the pixels the data see well (coverage above 1e-3 of its maximum;
+    "seen": above 0); "all" scores the whole map, the fair comparison between
+    experiments.
     """
     lines = ["| " + " | ".join(c for c, _ in COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     for d in results_dirs:
-        m = json.loads((Path(d) / "metrics.json").read_text())
+        m = read_metrics(d)
+        if all(_get(m, k) is None for _, k in COLUMNS[1:]):
+            hint = "; its runs: moonshine table --runs" if "runs" in m else ""
+            raise TableError(f"{Path(d) / 'metrics.json'}: none of the table's fields ("
+                             + ", ".join(k for _, k in COLUMNS[1:]) + f"){hint}")
         cells = [Path(d).name] + [_fmt(_get(m, k)) for _, k in COLUMNS[1:]]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
@@ -38,8 +75,15 @@ def results_table(results_dirs):
 def runs_table(results_dir, keys=("variant", "sampling", "n", "noise_psnr_db", "scene",
                                   "prior")):
     """One row per entry of ``runs``: its distinguishing parameters and scores."""
-    m = json.loads((Path(results_dir) / "metrics.json").read_text())
-    runs = [r for r in m.get("runs", [m]) if "psnr_db" in r]
+    m = read_metrics(results_dir)
+    path = Path(results_dir) / "metrics.json"
+    runs = m.get("runs", [m])
+    if not isinstance(runs, list) or not all(isinstance(r, dict) for r in runs):
+        raise TableError(f"{path}: runs must be a list of objects ({{...}}, one per run)")
+    runs = [r for r in runs if "psnr_db" in r]
+    if not runs:
+        raise TableError(f"{path}: no run with a psnr_db (neither in runs nor at the top "
+                         "level)")
     present = [k for k in keys if any(k in r for r in runs)]
     head = present + ["psnr_db", "pearson_r"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]

@@ -6,7 +6,9 @@ geometry (configs/ci-small.yaml, computed with moonshine.ephemeris), whose rows 
 checked against ``earthshine_matrix`` computed in one call in this process.
 """
 
+import logging
 import os
+import socket
 import threading
 import time
 
@@ -20,6 +22,7 @@ from moonshine.executor import (
     GEOMETRY_KEYS,
     EarthshineKernel,
     LocalExecutor,
+    SchedulerError,
     get_executor,
     parse_spec,
     transfer_rows,
@@ -46,8 +49,78 @@ def test_parse_spec():
     assert parse_spec("dask:local") == ("dask-local", 2)
     assert parse_spec("dask:local:4") == ("dask-local", 4)
     assert parse_spec("tcp://10.0.0.5:8786") == ("dask", "tcp://10.0.0.5:8786")
+    assert parse_spec(" local:2 ") == ("local", 2)
+    assert parse_spec("tcp://[::1]:8786") == ("dask", "tcp://[::1]:8786")
     with pytest.raises(ValueError, match="scheduler"):
         parse_spec("slurm")
+
+
+@pytest.mark.parametrize("spec", ["local:0", "local:-2", "local:abc", "local:", "local:2:3",
+                                  "dask:local:0", "dask:local:-1", "dask:local:x"])
+def test_parse_spec_refuses_bad_counts(spec):
+    """N >= 1 (dask:local:0 used to start no worker and wait forever)."""
+    with pytest.raises(SchedulerError, match="N must be a whole number >= 1") as err:
+        parse_spec(spec)
+    assert err.value.spec == spec and "local:N" in err.value.reason
+
+
+@pytest.mark.parametrize("spec", ["tcp://nohost", "tcp://host:0", "tcp://host:99999",
+                                  "tcp://:8786", "tcp://host:port"])
+def test_parse_spec_refuses_bad_addresses(spec):
+    with pytest.raises(SchedulerError, match="tcp://host:port") as err:
+        parse_spec(spec)
+    assert str(err.value).startswith(f"scheduler {spec!r}: ")
+
+
+def _closed_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]  # nothing listens there once closed
+
+
+def test_closed_port_fails_at_once():
+    """distributed would retry for 30 s and raise a bare OSError."""
+    address = f"tcp://127.0.0.1:{_closed_port()}"
+    t0 = time.perf_counter()
+    with pytest.raises(SchedulerError, match="cannot connect") as err:
+        with get_executor(address):
+            pass
+    assert time.perf_counter() - t0 < 5
+    assert err.value.spec == address
+
+
+def test_silent_server_times_out():
+    """A server that accepts but never sends the Dask handshake: distributed would wait
+    without a timeout; the probe gives up after ``connect_timeout``."""
+    with socket.socket() as srv:
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(1)
+        address = f"tcp://127.0.0.1:{srv.getsockname()[1]}"
+        t0 = time.perf_counter()
+        with pytest.raises(SchedulerError, match="no Dask scheduler answered within 1 s"):
+            with get_executor(address, connect_timeout=1):
+                pass
+        assert time.perf_counter() - t0 < 5
+
+
+def test_log_level_quiets_distributed_and_its_children(monkeypatch):
+    """``log_level`` raises distributed's loggers, children with a level of their own
+    included, and sets the level the worker processes read when they start."""
+    from moonshine import executor as E
+
+    monkeypatch.delenv("DASK_DISTRIBUTED__LOGGING", raising=False)
+    names = ("distributed", "distributed.nanny", "distributed.http.proxy", "distributed.gc")
+    old = {n: logging.getLogger(n).level for n in names}
+    try:
+        logging.getLogger("distributed.http.proxy").setLevel(logging.INFO)
+        E._set_dask_log_level(logging.ERROR)
+        assert all(logging.getLogger(n).getEffectiveLevel() == logging.ERROR for n in names)
+        with E._dask_log_env(logging.ERROR):
+            assert "'distributed': 'error'" in os.environ["DASK_DISTRIBUTED__LOGGING"]
+        assert "DASK_DISTRIBUTED__LOGGING" not in os.environ
+    finally:
+        for n, level in old.items():
+            logging.getLogger(n).setLevel(level)
 
 
 def test_local_map_keeps_order_and_bounds_tasks_in_flight():

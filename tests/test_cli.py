@@ -1,0 +1,133 @@
+"""The command line's contract: bad input is one line naming the option or file, the value
+and what is allowed, exit status 2, no traceback; ``--quiet`` keeps stderr empty."""
+
+import socket
+import time
+
+import pytest
+
+from .conftest import ROOT, run_cli
+
+CI = ROOT / "configs" / "ci-small.yaml"
+SCULPTURE = ROOT / "configs" / "sculpture.yaml"
+
+
+def _one_line_error(r):
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    assert "Traceback" not in r.stderr and len(lines) == 1, r.stderr
+    assert lines[0].startswith("error: ")
+    return lines[0]
+
+
+@pytest.mark.parametrize("spec", ["local:0", "local:-2", "local:abc", "dask:local:0",
+                                  "tcp://nohost", "slurm"])
+def test_bad_scheduler_is_one_line(spec, tmp_path):
+    r = run_cli("simulate", CI, "--until", "ephemeris", "--cache-dir", tmp_path / "c",
+                "--scheduler", spec, cwd=tmp_path)
+    line = _one_line_error(r)
+    assert f"--scheduler {spec!r}" in line
+    for form in ("local:N", "dask:local[:N]", "tcp://host:port"):
+        assert form in line, line
+    assert not (tmp_path / "c").exists()  # refused before any stage ran
+
+
+def test_unreachable_scheduler_is_one_line_and_fast(tmp_path):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # closed again: the connection is refused
+    t0 = time.perf_counter()
+    r = run_cli("run", CI, "--cache-dir", tmp_path / "c", "--scheduler",
+                f"tcp://127.0.0.1:{port}", cwd=tmp_path)
+    assert time.perf_counter() - t0 < 15
+    line = _one_line_error(r)
+    assert f"--scheduler 'tcp://127.0.0.1:{port}'" in line and "cannot connect" in line
+
+
+@pytest.mark.parametrize("args, command", [(("simulate",), "simulate"),
+                                           (("plan", "-k", "5"), "plan")])
+def test_command_that_does_not_apply_to_the_kind(args, command, tmp_path):
+    """No blame on an --until the user never gave."""
+    r = run_cli(args[0], SCULPTURE, *args[1:], "--cache-dir", tmp_path / "c", cwd=tmp_path)
+    line = _one_line_error(r)
+    assert "--until" not in line
+    assert f"{command} does not apply to kind sculpture (its stages: sculpture)" in line
+    assert "moonshine run" in line
+
+
+def test_given_until_is_named(tmp_path):
+    r = run_cli("run", SCULPTURE, "--until", "observe", "--cache-dir", tmp_path / "c",
+                cwd=tmp_path)
+    line = _one_line_error(r)
+    assert "--until: 'observe' is not a stage of kind sculpture" in line
+
+
+@pytest.mark.parametrize("text, runs, needle", [
+    ("[1, 2]", False, "an array, not a JSON object"),
+    ("[1, 2]", True, "an array, not a JSON object"),
+    ("7", True, "a number, not a JSON object"),
+    ("{}", False, "none of the table's fields"),
+    ("{}", True, "no run with a psnr_db"),
+    ('{"runs": 3}', True, "runs must be a list of objects"),
+    ('{"runs": [1]}', True, "runs must be a list of objects"),
+    ("{oops", False, "not valid JSON"),
+])
+def test_table_refuses_what_is_not_metrics(text, runs, needle, tmp_path):
+    d = tmp_path / "exp"
+    d.mkdir()
+    (d / "metrics.json").write_text(text)
+    r = run_cli("table", *(["--runs"] if runs else []), d, cwd=tmp_path)
+    line = _one_line_error(r)
+    assert str(d / "metrics.json") in line and needle in line, line
+    assert r.stdout == ""
+
+
+def test_table_of_metrics(tmp_path):
+    d = tmp_path / "exp"
+    d.mkdir()
+    (d / "metrics.json").write_text('{"psnr_db": 20.5, "n_observations": 10, '
+                                    '"runs": [{"n": 3, "psnr_db": 1.0, "pearson_r": 0.5}]}')
+    r = run_cli("table", d, cwd=tmp_path)
+    assert r.returncode == 0 and "| exp | 10 |" in r.stdout and "20.50" in r.stdout
+    r = run_cli("table", "--runs", d, cwd=tmp_path)
+    assert r.returncode == 0 and "| 3 | 1.000 | 0.500 |" in r.stdout
+
+
+def test_quiet_dask_local_keeps_stderr_empty(tmp_path):
+    """distributed logs every scheduler, nanny and worker event at INFO."""
+    r = run_cli("simulate", CI, "--until", "transfer", "--cache-dir", tmp_path / "c",
+                "--scheduler", "dask:local", "--quiet", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert r.stderr == "" and r.stdout == ""
+
+
+def test_verbose_logs_each_stage(tmp_path):
+    r = run_cli("simulate", CI, "--until", "observability", "--cache-dir", tmp_path / "c",
+                "-v", "--quiet", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "moonshine: executor local, 1 worker(s)" in r.stderr
+    for name in ("ephemeris", "observability"):
+        assert f"moonshine: {name}: computed in " in r.stderr, r.stderr
+    assert r.stdout == ""
+    quiet = run_cli("simulate", CI, "--until", "observability", "--cache-dir", tmp_path / "c",
+                    "--quiet", cwd=tmp_path)
+    assert quiet.returncode == 0 and quiet.stderr == "" and quiet.stdout == ""
+
+
+def test_sigterm_unwinds_like_ctrl_c(tmp_path):
+    """SIGTERM (``timeout``, batch schedulers) mid-run: exit 130 with the interrupted
+    message, completed stages kept, no temporary file or folder left behind."""
+    import signal
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "moonshine.cli", "run", str(CI),
+                             "--cache-dir", str(tmp_path / "cache")], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().startswith("ephemeris")  # a stage is complete
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "interrupted" in err and "Traceback" not in err
+    assert list((tmp_path / "cache" / "ephemeris").glob("*.h5"))
+    assert not [p for p in tmp_path.rglob(".*") if not p.name.endswith(".lock")]
