@@ -111,6 +111,8 @@ class Cache:
                 if status == "hit":
                     return final, False
                 if status == "corrupt":
+                    if final.is_dir():
+                        raise CacheError(f"{final} is a folder, not a cache file: remove it")
                     log.warning("cache file %s is incomplete or corrupt: recomputing", final)
                     final.unlink(missing_ok=True)
             fd, tmp = tempfile.mkstemp(prefix=f".{key[:16]}.", suffix=".tmp", dir=final.parent)

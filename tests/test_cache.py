@@ -7,10 +7,11 @@ import time
 
 import h5py
 import numpy as np
+import pytest
 import yaml
 
 from moonshine import config
-from moonshine.cache import Cache, stage_key
+from moonshine.cache import Cache, CacheError, stage_key
 from moonshine.pipeline import plan
 
 from .conftest import ROOT, run_cli
@@ -72,6 +73,17 @@ def test_truncated_or_incomplete_file_is_recomputed(tmp_path):
         del f.attrs["complete"]
     assert cache.status("s", key) == "corrupt"
     assert cache.get_or_compute("s", key, {}, _write)[1]
+
+
+def test_a_folder_in_a_cache_files_place_is_a_clear_error(tmp_path):
+    """A folder where a stage file belongs is reported (never deleted), not a crash."""
+    cache = Cache(tmp_path)
+    key = "ef" * 32
+    cache.path("s", key).mkdir(parents=True)
+    assert cache.status("s", key) == "corrupt"
+    with pytest.raises(CacheError, match="is a folder, not a cache file"):
+        cache.get_or_compute("s", key, {}, _write)
+    assert cache.path("s", key).is_dir()
 
 
 KILLED = """
