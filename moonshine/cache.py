@@ -18,7 +18,7 @@ import hashlib
 import json
 import logging
 import os
-import tempfile
+import secrets
 import time
 from pathlib import Path
 
@@ -29,11 +29,24 @@ from . import __version__
 log = logging.getLogger("moonshine")
 
 
-def default_mode(mode=0o666):
-    """``mode`` under the process's umask: what ``open`` or ``mkdir`` would give."""
-    mask = os.umask(0o022)  # reading the mask means setting it; restored at once
-    os.umask(mask)
-    return mode & ~mask
+def new_temporary(folder, prefix, suffix="", folder_too=False):
+    """Create a new file (or, ``folder_too``, folder) with a random name in ``folder``.
+
+    Unlike ``tempfile``'s, which are private (0600 / 0700), it gets the mode ``open`` or
+    ``mkdir`` gives under the umask: cache files and results are renamed into place and
+    shared.
+    """
+    for _ in range(100):
+        path = Path(folder) / f"{prefix}{secrets.token_hex(4)}{suffix}"
+        try:
+            if folder_too:
+                path.mkdir(0o777)
+            else:
+                os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+        except FileExistsError:
+            continue
+        return path
+    raise FileExistsError(f"no free temporary name in {folder}")
 
 
 class CacheError(OSError):
@@ -115,9 +128,7 @@ class Cache:
                         raise CacheError(f"{final} is a folder, not a cache file: remove it")
                     log.warning("cache file %s is incomplete or corrupt: recomputing", final)
                     final.unlink(missing_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=f".{key[:16]}.", suffix=".tmp", dir=final.parent)
-            os.close(fd)
-            os.chmod(tmp, default_mode(0o666))  # mkstemp makes it private (0600)
+            tmp = new_temporary(final.parent, f".{key[:16]}.", ".tmp")
             try:
                 with h5py.File(tmp, "w") as f:
                     f.attrs["stage"] = stage

@@ -181,10 +181,12 @@ def _with_common(fn):
 def main():
     """moonshine: diffuse reflectance imaging with the Moon, planets and sculptures."""
     import signal
+    import threading
 
     # `timeout`, `kill` and batch schedulers stop with SIGTERM: unwind as for Ctrl-C, so
     # temporary files are removed and completed stages kept.
-    signal.signal(signal.SIGTERM, _terminated)
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _terminated)
 
 
 def _terminated(signum, frame):
@@ -289,7 +291,7 @@ def table(results, runs):
         click.echo("".join(runs_table(r) for r in results) if runs else results_table(results))
     except TableError as e:
         _fail(str(e))
-    except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
+    except OSError as e:
         _fail(f"cannot read results: {e}")
 
 

@@ -572,7 +572,15 @@ class Plan(Strict):
 class Output(Strict):
     figures: bool = True
     fits: bool = False
-    dir: str | None = None
+    dir: str | None = None  # relative to the working directory, as results/<name>
+
+    @field_validator("dir")
+    @classmethod
+    def _dir(cls, v):
+        if v is not None and Path(v).name in ("", ".", ".."):
+            raise ValueError(f"{v!r} must end in a folder name of its own (publishing "
+                             "replaces the whole folder), e.g. results/my-run")
+        return v
 
 
 class Experiment(Strict):
@@ -642,8 +650,10 @@ class Experiment(Strict):
             raise ValueError("reconstruction.marginalize needs scene.clouds (a time-varying "
                              "map to marginalize)")
         if m is not None and (m.sigma_t != "from-clouds" or m.persistence_days is not None):
+            from .inference.operators import solver_path
+
             n_pix = self.grid.build().n_pix
-            if 8.0 * n_pix**2 > rec.memory_budget_gb * 1e9:
+            if solver_path(n_pix, rec.memory_budget_gb * 1e9) != "normal":
                 raise ValueError(
                     f"reconstruction.marginalize: a numeric sigma_t or persistence_days needs "
                     f"the explicit normal matrix, {8.0 * n_pix**2 / 1e9:.3g} GB for "

@@ -309,9 +309,11 @@ class SpinLikelihood:
         from .inference.priors import gaussian_precision
 
         self.t = np.asarray(t_jd, float)
+        if len(self.t) == 0:
+            raise ValueError("an empty light curve has no spin likelihood")
         sigma = np.broadcast_to(np.asarray(sigma, float), self.t.shape)
-        if np.any(~(sigma > 0)):
-            raise ValueError("sigma must be positive")
+        if not np.all(np.isfinite(sigma) & (sigma > 0)):
+            raise ValueError("sigma must be positive and finite")
         log_s = np.log(sigma)
         # 1 / r, the whitening weights; exactly 1 for one noise level.
         self.inv_r = np.exp(np.mean(log_s) - log_s) if np.ptp(log_s) > 0 else np.ones_like(log_s)

@@ -190,7 +190,7 @@ def report_status(exp, key):
         data = json.loads((results_dir(exp) / "metrics.json").read_text())
     except (OSError, ValueError):
         return "miss"
-    return "hit" if data.get("report_key") == key else "miss"
+    return "hit" if isinstance(data, dict) and data.get("report_key") == key else "miss"
 
 
 def run(exp, cache_dir, until=None, force=False, progress=None, summary=None, executor=None):

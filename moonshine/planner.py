@@ -277,6 +277,7 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
     from .stages_planet import evenly_spread
 
     cfg = exp.plan or Plan()
+    S.check_replaceable(plan_dir(exp))  # before the work, not after
     budget = budget if budget is not None else cfg.budget
     if budget is None:
         raise ValueError("give --budget K (or plan: {budget: K} in the config)")

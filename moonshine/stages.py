@@ -167,8 +167,7 @@ def transfer_stage(ctx, out):
     grid = exp.grid.build()
     idx = np.flatnonzero(obs["mask"][:])
     observability.require_observable(obs.attrs, len(idx), exp)
-    build = _planet_transfer if exp.kind == "planet" else _earthshine_transfer
-    time_index = build(ctx, out, eph, idx, grid)
+    time_index = _earthshine_transfer(ctx, out, eph, idx, grid)  # planets: stages_planet
     if len(time_index) == 0:
         raise ValueError(f"target.sample_points: at none of the {len(idx)} observable times "
                          "is a lunar sample point lit by the Earth and seen by the observer")
@@ -184,9 +183,7 @@ def transfer_stage(ctx, out):
     out.attrs["n_pixels_seen"] = int(np.sum(coverage > 0))
     out.attrs["summary"] = (f"A {A.shape[0]} x {A.shape[1]}, {int(np.sum(coverage > 0))} "
                             f"pixels ever seen, {len(idx) - len(time_index)} observable times "
-                            "dropped (no usable lunar point)" if exp.kind != "planet" else
-                            f"A {A.shape[0]} x {A.shape[1]}, {int(np.sum(coverage > 0))} "
-                            "pixels ever seen")
+                            "dropped (no usable lunar point)")
 
 
 # --- scene, observe -----------------------------------------------------------------
@@ -528,10 +525,7 @@ def reconstruct_stage(ctx, out):
     grid = exp.grid.build()
     rec = exp.reconstruction
     y_levels, sigma_levels = ob["y_levels"][:], ob["sigma_levels"][:]
-    n_levels, n_bands, n_obs = y_levels.shape
-    if n_obs == 0:
-        raise ValueError("no observations: every time was rejected by the observability "
-                         "limits (see `moonshine simulate --until observability`)")
+    n_levels, n_bands, _ = y_levels.shape
     variants = ["plain"]
     if rec.marginalize is not None:  # the config ensures scene.clouds
         variants = ["marginalized", "iid", "baseline"]
@@ -877,17 +871,15 @@ def publish(final, build):
     then replaces ``final`` by renames, so a reader never sees half a result.
     """
     import shutil
-    import tempfile
     from pathlib import Path
 
-    from .cache import default_mode
+    from .cache import new_temporary
 
     final = Path(final)
     check_replaceable(final)
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", dir=final.parent))
+    tmp = new_temporary(final.parent, f".{final.name}.", folder_too=True)
     try:
-        tmp.chmod(default_mode(0o777))  # mkdtemp makes it private; results are shared
         (tmp / "figures").mkdir()
         metrics = build(tmp)
         (tmp / "metrics.json").write_text(json.dumps(_json_safe(metrics), indent=2))

@@ -450,7 +450,8 @@ def planet_reconstruct_stage(ctx, out):
     x_hat = np.zeros((len(runs), len(bands), grid.n_pix))
     x_std = np.zeros_like(x_hat)
     diags, n_used = [], np.zeros((len(runs), len(bands)), np.int64)
-    bar = ctx.progress("reconstruct", len(runs) * len(bands), unit="solves")
+    bar = ctx.progress("reconstruct", len(runs) * S.solve_steps(exp.reconstruction, len(bands)),
+                       unit="steps")
     for r, (s, k, desc) in enumerate(runs):
         rows = rows_of[s]
         y, sig = run_data(ob, s, k, rows)
@@ -461,11 +462,10 @@ def planet_reconstruct_stage(ctx, out):
                 raise ValueError(f"band {band}: no observations in run {desc} (every time "
                                  "rejected, or the band is missing from the photometry file)")
             ne = band_normal_equations(A, rows[ok], y[b][ok], sig[b][ok])
-            xh, xs, d = S.solve(ne, grid, exp.reconstruction)
+            xh, xs, d = S.solve(ne, grid, exp.reconstruction, bar.update)
             x_hat[r, b], x_std[r, b] = xh[0], xs[0]
             n_used[r, b] = int(ok.sum())
             run_diag.append(d)
-            bar.update()
         diags.append(run_diag)
     bar.close()
     write_runs(out, x_hat, x_std, n_used, runs, diags)

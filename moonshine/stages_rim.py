@@ -49,6 +49,7 @@ def rim_transfer_stage(ctx, out):
     grid = exp.grid.build()
     spec = exp.target.sample_points
     idx = np.flatnonzero(obs["mask"][:])
+    S.observability.require_observable(obs.attrs, len(idx), exp)
     n_per = spec.lines * spec.points
     A = _create_A(out, n_per * len(idx), grid.n_pix, np.float64)
     per_row = {k: [] for k in ("line", "depth", "depth_arcsec", "sky_arcsec", "lat_deg",

@@ -55,6 +55,8 @@ BAD = [
     ("persistence over the memory budget", lambda d: d.update(
         scene={"clouds": {}}, reconstruction={"memory_budget_gb": 1e-6, "marginalize": {
             "persistence_days": 3}}), "reconstruction.marginalize"),
+    ("output.dir without a folder name", lambda d: d.update(output={"dir": "."}),
+     "output.dir"),
     ("numeric sigma_t over the memory budget", lambda d: d.update(
         scene={"clouds": {}}, reconstruction={"memory_budget_gb": 1e-6, "marginalize": {
             "sigma_t": 0.05}}), "reconstruction.marginalize"),

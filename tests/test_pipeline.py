@@ -49,13 +49,15 @@ def test_run_succeeds_and_writes_results(ci_run):
 def test_results_and_cache_files_follow_the_umask(ci_run):
     """Published results and cache files get the modes ``mkdir`` and ``open`` would give
     (temporary folders and files are private until renamed into place)."""
-    from moonshine.cache import default_mode
+    import os
 
     work, first, _ = ci_run
     assert first.returncode == 0, first.stderr
-    assert (work / "results" / "ci-small").stat().st_mode & 0o777 == default_mode(0o777)
+    mask = os.umask(0o022)  # the subprocess's, inherited from this one
+    os.umask(mask)
+    assert (work / "results" / "ci-small").stat().st_mode & 0o777 == 0o777 & ~mask
     for path in (work / "cache").glob("*/*.h5"):
-        assert path.stat().st_mode & 0o777 == default_mode(0o666), path
+        assert path.stat().st_mode & 0o777 == 0o666 & ~mask, path
 
 
 def test_an_output_dir_holding_other_files_is_refused_before_any_work(tmp_path):
@@ -77,7 +79,7 @@ def test_an_output_dir_holding_other_files_is_refused_before_any_work(tmp_path):
     assert not list((tmp_path / "cache").glob("*/*.h5"))
 
 
-def test_every_progress_bar_ends_at_its_total(tmp_path):
+def test_every_progress_bar_ends_at_its_total(tmp_path, monkeypatch):
     """Each stage's bar counts to exactly its total (the reconstruction's in Gaussian and
     IRLS steps, converged bands counting the iterations they did not need)."""
     from moonshine import config, pipeline
@@ -95,6 +97,7 @@ def test_every_progress_bar_ends_at_its_total(tmp_path):
         def close(self):
             pass
 
+    monkeypatch.chdir(tmp_path)  # the report publishes to ./results
     pipeline.run(config.load(CONFIG), tmp_path / "cache", progress=Bar)
     assert {b.desc for b in bars} >= {"ephemeris", "transfer", "reconstruct"}
     assert [(b.desc, b.n) for b in bars] == [(b.desc, b.total) for b in bars]
