@@ -755,6 +755,7 @@ def report_stage(ctx, out):
     levels = list(ob.attrs["psnr_db"])
     x_hat_l, x_std_l = rc["x_hat_levels"][:], rc["x_std_levels"][:]
     diags = json.loads(rc.attrs["diagnostics"])
+    bar = ctx.progress("report", 4, unit="steps")  # scores, resolution, figures, files
     runs = []
     for k, psnr in enumerate(levels):
         m, seen = score(x_hat_l[k], x_true, grid, coverage)
@@ -783,9 +784,11 @@ def report_stage(ctx, out):
         metrics["runs"] = runs
     if "y_mean_clean" in ob:
         metrics["clouds"] = cloud_statistics(sc, ob, tr["bin"][:], grid)
+    bar.update()
     res = identifiability(tr["A"], grid, diags[0]["gaussian_strength"])
     if res is not None:
         metrics["identifiability"] = res[1]
+    bar.update()
 
     def build(tmp):
         if exp.output.figures and res is not None:
@@ -801,6 +804,7 @@ def report_stage(ctx, out):
                 plots.clouds_figure(tmp / "figures" / "clouds.png", grid, sc["cover_bins"][:],
                                     x_true[0], rc["x_hat_variants"][:, 0, 0], runs,
                                     json.loads(rc.attrs["variants"]), seen)
+        bar.update()
         with h5py.File(tmp / "reconstruction.h5", "w") as f:
             for name, data in (("x_hat", x_hat_l[0]), ("x_std", x_std_l[0]),
                                ("x_true", x_true), ("coverage", coverage)):
@@ -815,10 +819,12 @@ def report_stage(ctx, out):
             write_fits(tmp / "x_hat.fits", grid, x_hat_l[0], exp.scene.bands, "reconstruction")
             write_fits(tmp / "x_std.fits", grid, x_std_l[0], exp.scene.bands, "posterior std")
             write_fits(tmp / "x_true.fits", grid, x_true, exp.scene.bands, "truth")
+        bar.update()
         seconds["report"] = time.perf_counter() - t_start
         return metrics
 
     publish(ctx.results_dir, build)
+    bar.close()
 
 
 def _sha256(path):

@@ -99,7 +99,7 @@ def test_every_progress_bar_ends_at_its_total(tmp_path, monkeypatch):
 
     monkeypatch.chdir(tmp_path)  # the report publishes to ./results
     pipeline.run(config.load(CONFIG), tmp_path / "cache", progress=Bar)
-    assert {b.desc for b in bars} >= {"ephemeris", "transfer", "reconstruct"}
+    assert {b.desc for b in bars} >= {"ephemeris", "transfer", "reconstruct", "report"}
     assert [(b.desc, b.n) for b in bars] == [(b.desc, b.total) for b in bars]
     (rec,) = [b for b in bars if b.desc == "reconstruct"]
     assert rec.total == 1 + 30  # one band: the Gaussian step, then max_iter IRLS steps
