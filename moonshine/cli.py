@@ -157,7 +157,7 @@ def _result_summary(path):
 
 
 _common = [
-    click.argument("config", type=click.Path(dir_okay=False)),
+    click.argument("config", type=click.Path()),  # config.load checks it, in one line
     click.option("--cache-dir", default=".cache/moonshine", show_default=True,
                  help="Where stage files are kept."),
     click.option("--force", is_flag=True, help="Recompute the stages even if cached."),
@@ -194,7 +194,7 @@ def _terminated(signum, frame):
 
 
 @main.command()
-@click.argument("config", type=click.Path(dir_okay=False))
+@click.argument("config", type=click.Path())
 def validate(config):
     """Check an experiment file and print what it will run."""
     from .pipeline import chain
@@ -229,7 +229,7 @@ def run_cmd(config, cache_dir, force, until, quiet, verbose, scheduler):
 
 
 @main.command()
-@click.argument("config", type=click.Path(dir_okay=False))
+@click.argument("config", type=click.Path())
 @click.option("--cache-dir", default=".cache/moonshine", show_default=True)
 def stages(config, cache_dir):
     """Show the stage graph with the cache status and file of each stage."""
@@ -245,7 +245,7 @@ def stages(config, cache_dir):
 
 
 @main.command(name="plan")
-@click.argument("config", type=click.Path(dir_okay=False))
+@click.argument("config", type=click.Path())
 @click.option("--budget", "-k", type=int, default=None, metavar="K",
               help="How many times (or nights) to choose [default: plan.budget].")
 @click.option("--nights", is_flag=True, default=None, help="Choose whole nights, not times.")

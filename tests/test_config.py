@@ -247,6 +247,13 @@ def test_unreadable_or_missing_file(tmp_path, content, needle):
     assert r.returncode == 2 and needle in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
+def test_a_folder_for_a_config_is_one_line(tmp_path):
+    (tmp_path / "cfg").mkdir()
+    r = run_cli("validate", tmp_path / "cfg", cwd=tmp_path)
+    assert r.returncode == 2 and "Is a directory" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
 def test_validate_accepts_good_file(tmp_path):
     cfg = tmp_path / "good.yaml"
     cfg.write_text(yaml.safe_dump(GOOD))
