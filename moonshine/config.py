@@ -665,9 +665,8 @@ class Experiment(Strict):
     @field_validator("sculpture")
     @classmethod
     def _sculpture(cls, v):
-        from .sculpture_analysis import DEFAULTS, settings
+        from .sculpture_analysis import settings
 
-        _like(v or {}, DEFAULTS, "sculpture")
         settings(v)  # raises ValueError naming the field
         return v
 
@@ -691,34 +690,6 @@ class Experiment(Strict):
 
     def canonical_json(self):
         return json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
-
-
-def _like(value, default, where):
-    """Check a free-form section against its defaults' types (numbers, strings, lists, dicts)."""
-    if isinstance(default, dict):
-        if not isinstance(value, dict):
-            raise ValueError(f"{where} must be a mapping")
-        for k, v in value.items():
-            if k in default:
-                _like(v, default[k], f"{where}.{k}")
-        return
-    if isinstance(default, bool):
-        ok = isinstance(value, bool)
-    elif isinstance(default, (int, float)):
-        ok = (isinstance(value, (int, float)) and not isinstance(value, bool)
-              and math.isfinite(value))
-    elif isinstance(default, str):
-        ok = isinstance(value, (str, int, float)) and not isinstance(value, bool)
-    elif isinstance(default, list):
-        if not isinstance(value, list):
-            raise ValueError(f"{where}: {value!r} must be a list like {default!r}")
-        for i, x in enumerate(value if default else []):
-            _like(x, default[0], f"{where}[{i}]")
-        return
-    else:
-        ok = True
-    if not ok:
-        raise ValueError(f"{where}: {value!r} must be like {default!r}")
 
 
 def _loc(err):
