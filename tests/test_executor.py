@@ -130,18 +130,18 @@ def test_local_map_keeps_order_and_bounds_tasks_in_flight():
         with lock:
             live[0] += 1
             peak[0] = max(peak[0], live[0])
-        time.sleep(delay * (i % 3))
+        time.sleep(delay * (1 + i % 3))  # every task lasts: the window fills
         with lock:
             live[0] -= 1
         return i * i
 
     ex = LocalExecutor(threads=8)  # more threads than the window: the window must bound it
     try:
-        out = list(ex.map(task, range(20), window=4, delay=0.02))
+        out = list(ex.map(task, range(20), window=4, delay=0.05))
     finally:
         ex.close()
     assert out == [i * i for i in range(20)]
-    assert 1 < peak[0] <= 4
+    assert peak[0] == 4  # exactly the window: never more, and it is used
     assert list(LocalExecutor().map(task, range(5), delay=0.0)) == [0, 1, 4, 9, 16]
 
 
