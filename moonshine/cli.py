@@ -79,16 +79,17 @@ def _configure_logging(verbose):
 
 def _until(exp, until, command, default=None):
     """The stage to stop after: ``--until`` if given (checked), else ``default``."""
-    from .pipeline import CHAINS
+    from .pipeline import CHAINS, chain
 
     names = CHAINS[exp.kind]
     if until is None and default is not None and default not in names:
         _fail(f"{command} does not apply to kind {exp.kind} (its stages: "
               f"{', '.join(names)}); use moonshine run")
     until = until if until is not None else default
-    if until is not None and until not in names:
-        _fail(f"--until: {until!r} is not a stage of kind {exp.kind} (its stages: "
-              f"{', '.join(names)})")
+    try:
+        chain(exp, until)  # checks --until before any work
+    except ValueError as e:
+        _fail(str(e))
     return until
 
 

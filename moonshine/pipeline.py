@@ -133,8 +133,8 @@ def chain(exp, until=None):
     names = CHAINS[exp.kind]
     if until is not None:
         if until not in names:
-            raise ValueError(f"--until: {until!r} is not a stage of a {exp.kind} experiment "
-                             f"(stages: {', '.join(names)})")
+            raise ValueError(f"--until: {until!r} is not a stage of kind {exp.kind} (its "
+                             f"stages: {', '.join(names)})")
         names = names[: names.index(until) + 1]
     return names
 

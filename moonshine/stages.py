@@ -298,6 +298,16 @@ def solve_steps(rec, n_bands):
     return n_bands * (1 + (rec.max_iter if rec.prior == "sparse" else 0))
 
 
+def gaussian(ne, Q, strength, std=True):
+    """The Gaussian posterior: exact on explicit normal equations, by CG on streamed ones."""
+    from .inference import operators as op
+    from .inference.gaussian import gaussian_posterior
+
+    if isinstance(ne, op.StreamedNormalEquations):
+        return op.gaussian_posterior_cg(ne, Q, strength, std=std)
+    return gaussian_posterior(ne, Q, strength, std=std)
+
+
 def solve(ne, grid, rec, tick=None):
     """Posterior mean, std and diagnostics for one set of normal equations.
 
@@ -307,19 +317,17 @@ def solve(ne, grid, rec, tick=None):
     :func:`solve_steps` steps.
     """
     from .inference import operators as op
-    from .inference.gaussian import gaussian_posterior
     from .inference.priors import gaussian_precision
     from .inference.sparse import sparse_map
 
     D, w = grid.differences()
     Q = gaussian_precision(D, w)
     streamed = isinstance(ne, op.StreamedNormalEquations)  # the matrix-free path (CG)
+    g = gaussian(ne, Q, rec.strength)
     if streamed:
-        g = op.gaussian_posterior_cg(ne, Q, rec.strength)
         diag = {"gaussian_strength": g.strength, "solver": "matrix-free CG",
                 "strength_method": "evidence fixed point (stochastic trace)"}
     else:
-        g = gaussian_posterior(ne, Q, rec.strength)
         diag = {"gaussian_strength": g.strength,
                 "strength_method": "type-II maximum likelihood (evidence)"
                 if rec.strength == "auto" else "fixed"}
@@ -484,8 +492,6 @@ def pilot_surface(exp, grid, A, y, sigma, bins, pool, executor):
     earth-clouds the result is within 0.02 dB of one built on the true surface.
     """
     from .clouds import surface_from_mean_map
-    from .inference import operators as op
-    from .inference.gaussian import gaussian_posterior
     from .inference.priors import gaussian_precision
 
     c = exp.scene.clouds
@@ -494,9 +500,7 @@ def pilot_surface(exp, grid, A, y, sigma, bins, pool, executor):
     covs, _ = cloud_covariance(exp, grid, x0[None])
     ne = marginal_equations(A, y, bins, sigma, covs[0], pool, executor,
                             exp.reconstruction.memory_budget_gb)
-    posterior = (op.gaussian_posterior_cg if isinstance(ne, op.StreamedNormalEquations)
-                 else gaussian_posterior)
-    g = posterior(ne, gaussian_precision(*grid.differences()), "auto", std=False)
+    g = gaussian(ne, gaussian_precision(*grid.differences()), "auto", std=False)
     return surface_from_mean_map(g.mean[0], grid, c.mean_cover, c.albedo)
 
 
