@@ -476,10 +476,24 @@ def merge_band_diagnostics(ds):
 
 
 def uniform_level(A, y):
-    """Least-squares albedo of a uniform map, ``(s . y) / (s . s)`` with ``s = A 1``."""
+    """Least-squares albedo of a uniform map, ``(s . y) / (s . s)`` with ``s = A 1``;
+    ``y`` ``(n_obs,)`` gives a number, ``(n_bands, n_obs)`` one per band."""
     s = np.concatenate([np.asarray(A[lo:lo + 4096]).sum(axis=1)
                         for lo in range(0, A.shape[0], 4096)])
-    return float(s @ y / max(s @ s, 1e-300))
+    level = np.asarray(y) @ s / max(s @ s, 1e-300)
+    return float(level) if np.ndim(level) == 0 else level
+
+
+def uniform_fit(A, y, x_true, grid, coverage):
+    """The no-structure reference: the uniform map fitted to the same data, scored.
+
+    A reconstruction that scores no better has recovered the mean level and nothing of
+    the map (its Pearson r is undefined, so only PSNR and SSIM are given).
+    """
+    level = np.atleast_1d(uniform_level(A, y))
+    m, _ = score(np.repeat(level[:, None], grid.n_pix, axis=1), x_true, grid, coverage)
+    return {"albedo": level.tolist(), "psnr_db": m["psnr_db"], "ssim": m["ssim"],
+            "all_pixels_psnr_db": m["all_pixels"]["psnr_db"]}
 
 
 def pilot_surface(exp, grid, A, y, sigma, bins, pool, executor):
@@ -742,7 +756,7 @@ def write_fits(path, grid, x, band_names, what):
     return path
 
 
-@stage("report", "6", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
+@stage("report", "7", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
                                  "reconstruct"), sections=("output",))
 def report_stage(ctx, out):
     import time
@@ -786,6 +800,8 @@ def report_stage(ctx, out):
                "seconds": seconds, "report_key": ctx.keys[ctx.name], **provenance(exp)}
     if len(runs) > 1:
         metrics["runs"] = runs
+    # of the first noise level's data (with clouds, the cloudy data (e) and (f) invert)
+    metrics["uniform_fit"] = uniform_fit(tr["A"], ob["y_levels"][0], x_true, grid, coverage)
     if "y_mean_clean" in ob:
         metrics["clouds"] = cloud_statistics(sc, ob, tr["bin"][:], grid)
     bar.update()

@@ -3,7 +3,12 @@
 import numpy as np
 
 from moonshine.grids import LatLonGrid
-from moonshine.stages import merge_band_diagnostics, noise_sigma, sunlit_and_seen_from_moon
+from moonshine.stages import (
+    merge_band_diagnostics,
+    noise_sigma,
+    sunlit_and_seen_from_moon,
+    uniform_fit,
+)
 
 
 def test_fig4_region_geometry():
@@ -35,3 +40,14 @@ def test_band_diagnostics_merge_like_a_joint_solve():
     assert m == {"strength": [0.5, 0.25], "gaussian_strength": [2.0, 4.0],
                  "iterations": [7, 9], "objective": [[3.0, 2.0], [5.0]],
                  "strength_method": "evidence"}
+
+
+def test_uniform_fit_is_the_least_squares_constant():
+    """Rows s = A 1 = (2, 1) and y = (5, 1): level (2*5 + 1*1) / (4 + 1) = 2.2, scored
+    against a truth of 2.0 and 2.6 on a two-pixel grid: rms error sqrt((0.04+0.16)/2)."""
+    grid = LatLonGrid(2, 1)
+    A = np.array([[1.0, 1.0], [0.0, 1.0]])
+    fit = uniform_fit(A, np.array([[5.0, 1.0]]), np.array([[2.0, 2.6]]), grid,
+                      np.ones(2))
+    assert np.allclose(fit["albedo"], [2.2])
+    assert np.isclose(fit["psnr_db"], -10 * np.log10(0.1))
