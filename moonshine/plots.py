@@ -40,11 +40,26 @@ def map_panel(ax, grid, values, title, cmap="gray", vmin=None, vmax=None, label=
     im = ax.imshow(img, extent=grid.extent_deg, origin="upper", cmap=cm, vmin=vmin, vmax=vmax,
                    interpolation="nearest", aspect="auto")
     degree_axes(ax, title)
-    cb = ax.figure.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
+    cb = ax.figure.colorbar(im, ax=ax, fraction=0.046, pad=0.02, extend=_extend(img, vmin, vmax))
     cb.ax.tick_params(labelsize=7)
     if label:
         cb.set_label(label, fontsize=8)
     return im
+
+
+def _extend(img, vmin, vmax):
+    """Colour-bar arrows on the sides where values are clipped by ``vmin`` / ``vmax``."""
+    v = np.ma.compressed(np.ma.masked_invalid(img))
+    low = vmin is not None and v.size and v.min() < vmin
+    high = vmax is not None and v.size and v.max() > vmax
+    return {(True, True): "both", (True, False): "min", (False, True): "max"}.get(
+        (bool(low), bool(high)), "neither")
+
+
+def clipped_note(x, vmin, vmax):
+    """`` (values a to b, clipped)`` when ``x`` leaves ``[vmin, vmax]``, else ``""``."""
+    lo, hi = float(np.nanmin(x)), float(np.nanmax(x))
+    return f" (values {lo:.3g} to {hi:.3g}, clipped)" if lo < vmin or hi > vmax else ""
 
 
 def _save(fig, path):
@@ -167,5 +182,6 @@ def clouds_figure(path, grid, cover_bins, x_mean, x_variants, runs, variants, se
         x = x_variants[variants.index(name)]
         m = first[name]
         map_panel(ax, grid, x, f"{titles[name]}\nPSNR {m['psnr_db']:.1f} dB, "
-                  f"r = {m['pearson_r']:.3f}", vmin=0, vmax=vmax, label="albedo")
+                  f"r = {m['pearson_r']:.3f}{clipped_note(x, 0, vmax)}", vmin=0, vmax=vmax,
+                  label="albedo")
     return _save(fig, path)
