@@ -27,9 +27,10 @@ solver, the scores, the atomic publishing of results).
   band, from normal equations accumulated over that band's rows, whitened by each row's
   sigma.
 * ``report``: ``metrics.json`` with ``runs`` (``sampling``, ``n``, ``psnr_db``,
-  ``pearson_r``, ``ssim``, ``lon_profile_r``; with several realizations their means, a
-  ``spread`` and the ``per_realization`` values) and ``identifiability`` (the run with
-  the most observations in the main band), tables ``runs.csv`` / ``runs.md``, and
+  ``pearson_r``, ``ssim``, ``lon_profile_r``, ``uniform_fit_psnr_db`` (the uniform map
+  fitted to the run's data, the no-structure reference); with several realizations
+  their means, a ``spread`` and the ``per_realization`` values) and ``identifiability``
+  (the run with the most observations in the main band), tables ``runs.csv`` / ``runs.md``, and
   figures (a row of maps, longitude profiles, contribution maps, false colour,
   ``resolution.png``; maps of realization 0).
 """
@@ -515,20 +516,29 @@ def _slug(desc):
     return _run_label(desc).replace(" n=", "-").replace(", ", "-").replace(" ", "")
 
 
-def _rows_with_data(ob, s, k, rows):
-    y, _ = run_data(ob, s, k, rows)
-    return rows[np.isfinite(y).any(axis=0)]
-
-
 def _contribution(A, rows, grid):
-    """Column sums of A over ``rows`` and the fraction of rows in which each pixel counts."""
+    """Column sums of A over ``rows``, the fraction of rows in which each pixel counts,
+    and the row sums (each row's light from a uniform unit map)."""
     cov = np.zeros(grid.n_pix)
     seen = np.zeros(grid.n_pix)
+    row_sums = np.empty(len(rows))
     for lo in range(0, len(rows), 4096):
         Ac = np.asarray(A[rows[lo:lo + 4096]])
         cov += Ac.sum(axis=0)
         seen += (Ac > 0).sum(axis=0)
-    return cov, seen / max(len(rows), 1)
+        row_sums[lo:lo + len(Ac)] = Ac.sum(axis=1)
+    return cov, seen / max(len(rows), 1), row_sums
+
+
+def uniform_fit_levels(row_sums, y, sigma):
+    """Per band, the albedo of the uniform map fitted to ``y`` (bands x rows, NaN where
+    missing) by least squares weighted by ``1 / sigma``: the no-structure reference."""
+    levels = []
+    for yb, sb in zip(y, sigma, strict=True):
+        ok = np.isfinite(yb)
+        a, z = row_sums[ok] / sb[ok], yb[ok] / sb[ok]
+        levels.append(float(a @ z / max(a @ a, 1e-300)))
+    return np.array(levels)
 
 
 #: Metrics whose spread over realizations is reported.
@@ -569,7 +579,7 @@ def _tables(folder, runs):
             for r in runs]
     cols = ["sampling", "n", "noise_psnr_db", "n_observations", "realizations", "psnr_db",
             "psnr_db_std", "pearson_r", "pearson_r_std", "ssim", "lon_profile_r",
-            "lon_profile_r_std"]
+            "lon_profile_r_std", "uniform_fit_psnr_db"]
     cols = [c for c in cols if any(c in r for r in runs)]
     fmt = lambda v: "" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))  # noqa: E731
     csv_lines = [",".join(cols)] + [",".join(fmt(r.get(c)) for c in cols) for r in runs]
@@ -579,7 +589,7 @@ def _tables(folder, runs):
     (folder / "runs.md").write_text("\n".join(md) + "\n")
 
 
-@stage("report", "4", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
+@stage("report", "5", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
                                  "reconstruct"), sections=("output",), kinds=KIND)
 def planet_report_stage(ctx, out):
     import time
@@ -600,9 +610,13 @@ def planet_report_stage(ctx, out):
     rows_of = sampling_rows(tr)
     results, cover = [], []
     for r, (s, k, desc) in enumerate(runs):
-        rows = _rows_with_data(ob, s, k, rows_of[s])
-        cov, frac = _contribution(A, rows, grid)
+        y, sigma = run_data(ob, s, k, rows_of[s])
+        has_data = np.isfinite(y).any(axis=0)
+        rows = rows_of[s][has_data]
+        cov, frac, row_sums = _contribution(A, rows, grid)
         m, seen = S.score(x_hat_r[r], x_true, grid, cov)
+        flat = uniform_fit_levels(row_sums, y[:, has_data], sigma[:, has_data])
+        m_flat, _ = S.score(np.repeat(flat[:, None], grid.n_pix, axis=1), x_true, grid, cov)
         per_band = {}
         for b, band in enumerate(bands):
             mb, _ = S.score(x_hat_r[r, b], x_true[b], grid, cov)
@@ -614,6 +628,7 @@ def planet_report_stage(ctx, out):
         res = {**desc, **{q: m[q] for q in ("psnr_db", "pearson_r", "ssim", "regions",
                                             "hemispheres")},
                "lon_profile_r": float(np.mean([v["lon_profile_r"] for v in per_band.values()])),
+               "uniform_fit_psnr_db": m_flat["psnr_db"],
                "n_observations": int(len(rows)), "n_pixels_seen": int(np.sum(cov > 0)),
                "n_pixels_scored": int(seen.sum()),
                "southernmost_latitude_seen_deg": float(lat[cov > 0].min()) if cov.any() else None,
@@ -634,7 +649,8 @@ def planet_report_stage(ctx, out):
     seconds = {name: float(ctx.inputs[name].attrs.get("seconds", 0.0))
                for name in ctx.inputs.paths}
     metrics = {k: first[k] for k in ("psnr_db", "pearson_r", "ssim", "lon_profile_r", "regions",
-                                     "hemispheres", "n_observations", "n_pixels_seen",
+                                     "hemispheres", "uniform_fit_psnr_db", "n_observations",
+                                     "n_pixels_seen",
                                      "n_pixels_scored", "southernmost_latitude_seen_deg",
                                      "light_fraction_lat_30") if k in first}
     if "bands" in first:
