@@ -6,7 +6,8 @@ from pathlib import Path
 COLUMNS = (("experiment", None), ("observations", "n_observations"),
            ("nights", "n_nights"), ("pixels seen / scored", "n_pixels_seen n_pixels_scored"),
            ("PSNR scored (dB)", "psnr_db"), ("r scored", "pearson_r"),
-           ("SSIM scored", "ssim"), ("PSNR all (dB)", "all_pixels.psnr_db"),
+           ("SSIM scored", "ssim"), ("PSNR uniform fit (dB)", "uniform_fit.psnr_db"),
+           ("PSNR all (dB)", "all_pixels.psnr_db"),
            ("r all", "all_pixels.pearson_r"))
 
 
@@ -58,7 +59,8 @@ def results_table(results_dirs):
 
     "scored" covers the pixels the data see well (coverage above 1e-3 of its maximum;
     "seen": above 0); "all" scores the whole map, the fair comparison between
-    experiments.
+    experiments; "uniform fit" scores the uniform map fitted to the same data (scored
+    pixels), what a reconstruction must beat to have found any structure.
     """
     lines = ["| " + " | ".join(c for c, _ in COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     for d in results_dirs:

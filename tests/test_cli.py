@@ -86,9 +86,13 @@ def test_table_of_metrics(tmp_path):
     d = tmp_path / "exp"
     d.mkdir()
     (d / "metrics.json").write_text('{"psnr_db": 20.5, "n_observations": 10, '
+                                    '"uniform_fit": {"psnr_db": 12.25}, '
                                     '"runs": [{"n": 3, "psnr_db": 1.0, "pearson_r": 0.5}]}')
     r = run_cli("table", d, cwd=tmp_path)
     assert r.returncode == 0 and "| exp | 10 |" in r.stdout and "20.50" in r.stdout
+    head, _, row = r.stdout.strip().splitlines()
+    cells = dict(zip(head.split(" | "), row.split(" | "), strict=True))
+    assert cells["PSNR uniform fit (dB)"] == "12.25"
     r = run_cli("table", "--runs", d, cwd=tmp_path)
     assert r.returncode == 0 and "| 3 | 1.000 | 0.500 |" in r.stdout
 
