@@ -475,24 +475,41 @@ def merge_band_diagnostics(ds):
     return out
 
 
+def row_sums(A):
+    """``A 1`` in row chunks: each row's signal from a uniform unit map."""
+    return np.concatenate([np.asarray(A[lo:lo + 4096]).sum(axis=1)
+                           for lo in range(0, A.shape[0], 4096)])
+
+
+def uniform_fit_levels(sums, y, sigma=None):
+    """Per band, the albedo of the uniform map fitted to ``y`` (bands x rows, NaN where
+    missing) by least squares, rows weighted by ``1 / sigma`` (bands x rows) if given:
+    ``(s . y) / (s . s)`` over the whitened rows, with ``s = A 1`` (``sums``)."""
+    y = np.atleast_2d(y)
+    sigma = np.ones_like(y) if sigma is None else np.atleast_2d(sigma)
+    levels = []
+    for yb, sb in zip(y, sigma, strict=True):
+        ok = np.isfinite(yb)
+        a, z = sums[ok] / sb[ok], yb[ok] / sb[ok]
+        levels.append(float(a @ z / max(a @ a, 1e-300)))
+    return np.array(levels)
+
+
 def uniform_level(A, y):
-    """Least-squares albedo of a uniform map, ``(s . y) / (s . s)`` with ``s = A 1``;
-    ``y`` ``(n_obs,)`` gives a number, ``(n_bands, n_obs)`` one per band."""
-    s = np.concatenate([np.asarray(A[lo:lo + 4096]).sum(axis=1)
-                        for lo in range(0, A.shape[0], 4096)])
-    level = np.asarray(y) @ s / max(s @ s, 1e-300)
-    return float(level) if np.ndim(level) == 0 else level
+    """Least-squares albedo of a uniform map fitted to ``y`` ``(n_obs,)``."""
+    return float(uniform_fit_levels(row_sums(A), y)[0])
 
 
-def uniform_fit(A, y, x_true, grid, coverage):
-    """The no-structure reference: the uniform map fitted to the same data, scored.
+def uniform_fit(levels, x_true, grid, coverage):
+    """The no-structure reference: the uniform map of ``levels`` (per band, from
+    :func:`uniform_fit_levels`), scored as a reconstruction.
 
     A reconstruction that scores no better has recovered the mean level and nothing of
-    the map (its Pearson r is undefined, so only PSNR and SSIM are given).
+    the map (a uniform map's Pearson r is undefined, so only PSNR and SSIM are given).
     """
-    level = np.atleast_1d(uniform_level(A, y))
-    m, _ = score(np.repeat(level[:, None], grid.n_pix, axis=1), x_true, grid, coverage)
-    return {"albedo": level.tolist(), "psnr_db": m["psnr_db"], "ssim": m["ssim"],
+    m, _ = score(np.repeat(np.asarray(levels)[:, None], grid.n_pix, axis=1), x_true, grid,
+                 coverage)
+    return {"albedo": np.asarray(levels).tolist(), "psnr_db": m["psnr_db"], "ssim": m["ssim"],
             "all_pixels_psnr_db": m["all_pixels"]["psnr_db"]}
 
 
@@ -801,7 +818,8 @@ def report_stage(ctx, out):
     if len(runs) > 1:
         metrics["runs"] = runs
     # of the first noise level's data (with clouds, the cloudy data (e) and (f) invert)
-    metrics["uniform_fit"] = uniform_fit(tr["A"], ob["y_levels"][0], x_true, grid, coverage)
+    metrics["uniform_fit"] = uniform_fit(uniform_fit_levels(row_sums(tr["A"]), ob["y_levels"][0]),
+                                         x_true, grid, coverage)
     if "y_mean_clean" in ob:
         metrics["clouds"] = cloud_statistics(sc, ob, tr["bin"][:], grid)
     bar.update()

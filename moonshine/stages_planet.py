@@ -530,17 +530,6 @@ def _contribution(A, rows, grid):
     return cov, seen / max(len(rows), 1), row_sums
 
 
-def uniform_fit_levels(row_sums, y, sigma):
-    """Per band, the albedo of the uniform map fitted to ``y`` (bands x rows, NaN where
-    missing) by least squares weighted by ``1 / sigma``: the no-structure reference."""
-    levels = []
-    for yb, sb in zip(y, sigma, strict=True):
-        ok = np.isfinite(yb)
-        a, z = row_sums[ok] / sb[ok], yb[ok] / sb[ok]
-        levels.append(float(a @ z / max(a @ a, 1e-300)))
-    return np.array(levels)
-
-
 #: Metrics whose spread over realizations is reported.
 SPREAD_KEYS = ("psnr_db", "pearson_r", "ssim", "lon_profile_r")
 
@@ -615,8 +604,8 @@ def planet_report_stage(ctx, out):
         rows = rows_of[s][has_data]
         cov, frac, row_sums = _contribution(A, rows, grid)
         m, seen = S.score(x_hat_r[r], x_true, grid, cov)
-        flat = uniform_fit_levels(row_sums, y[:, has_data], sigma[:, has_data])
-        m_flat, _ = S.score(np.repeat(flat[:, None], grid.n_pix, axis=1), x_true, grid, cov)
+        flat = S.uniform_fit(S.uniform_fit_levels(row_sums, y[:, has_data], sigma[:, has_data]),
+                             x_true, grid, cov)
         per_band = {}
         for b, band in enumerate(bands):
             mb, _ = S.score(x_hat_r[r, b], x_true[b], grid, cov)
@@ -628,7 +617,7 @@ def planet_report_stage(ctx, out):
         res = {**desc, **{q: m[q] for q in ("psnr_db", "pearson_r", "ssim", "regions",
                                             "hemispheres")},
                "lon_profile_r": float(np.mean([v["lon_profile_r"] for v in per_band.values()])),
-               "uniform_fit_psnr_db": m_flat["psnr_db"],
+               "uniform_fit_psnr_db": flat["psnr_db"],
                "n_observations": int(len(rows)), "n_pixels_seen": int(np.sum(cov > 0)),
                "n_pixels_scored": int(seen.sum()),
                "southernmost_latitude_seen_deg": float(lat[cov > 0].min()) if cov.any() else None,

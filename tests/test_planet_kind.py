@@ -13,7 +13,7 @@ import yaml
 from moonshine.config import Sampling, load
 from moonshine.grids import LatLonGrid
 from moonshine.pipeline import run
-from moonshine.stages_planet import longitude_profile, select_times, uniform_fit_levels
+from moonshine.stages_planet import longitude_profile, select_times
 
 from .conftest import run_cli
 from .test_ephemeris import _formula_angles_mars as formula_angles_mars
@@ -87,14 +87,6 @@ def test_longitude_profile_exact_case():
     centres, prof = longitude_profile(x, grid)
     assert centres.tolist() == pytest.approx(np.arange(-165, 180, 30).tolist())
     assert prof == pytest.approx(np.cos(np.radians(centres)))
-
-
-def test_uniform_fit_weights_rows_by_their_sigma_and_skips_gaps():
-    """Row sums s = (1, 2, 4), y = (3, 2, NaN), sigma = (1, 2, 1): the weighted fit is
-    (1*3/1 + 2*2/4) / (1/1 + 4/4) = 2; the NaN row is a gap."""
-    levels = uniform_fit_levels(np.array([1.0, 2.0, 4.0]), np.array([[3.0, 2.0, np.nan]]),
-                                np.array([[1.0, 2.0, 1.0]]))
-    assert levels.tolist() == pytest.approx([2.0])
 
 
 # --- geometry through the kind path ------------------------------------------------------

@@ -6,8 +6,10 @@ from moonshine.grids import LatLonGrid
 from moonshine.stages import (
     merge_band_diagnostics,
     noise_sigma,
+    row_sums,
     sunlit_and_seen_from_moon,
     uniform_fit,
+    uniform_fit_levels,
 )
 
 
@@ -47,7 +49,15 @@ def test_uniform_fit_is_the_least_squares_constant():
     against a truth of 2.0 and 2.6 on a two-pixel grid: rms error sqrt((0.04+0.16)/2)."""
     grid = LatLonGrid(2, 1)
     A = np.array([[1.0, 1.0], [0.0, 1.0]])
-    fit = uniform_fit(A, np.array([[5.0, 1.0]]), np.array([[2.0, 2.6]]), grid,
-                      np.ones(2))
-    assert np.allclose(fit["albedo"], [2.2])
+    levels = uniform_fit_levels(row_sums(A), np.array([[5.0, 1.0]]))
+    assert np.allclose(levels, [2.2])
+    fit = uniform_fit(levels, np.array([[2.0, 2.6]]), grid, np.ones(2))
     assert np.isclose(fit["psnr_db"], -10 * np.log10(0.1))
+
+
+def test_uniform_fit_weights_rows_by_their_sigma_and_skips_gaps():
+    """Row sums s = (1, 2, 4), y = (3, 2, NaN), sigma = (1, 2, 1): the weighted fit is
+    (1*3/1 + 2*2/4) / (1/1 + 4/4) = 2; the NaN row is a gap."""
+    levels = uniform_fit_levels(np.array([1.0, 2.0, 4.0]), np.array([[3.0, 2.0, np.nan]]),
+                                np.array([[1.0, 2.0, 1.0]]))
+    assert np.allclose(levels, [2.0])
