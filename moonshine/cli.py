@@ -107,8 +107,10 @@ def _run(config, cache_dir, until, force, quiet, verbose, scheduler="local", com
         _fail(f"--scheduler {e.spec!r}: {e.reason}")
     warnings.formatwarning = lambda msg, cat, *a, **k: f"warning: {msg}\n"
     log = _configure_logging(verbose)
-    # dask.distributed logs every worker start and stop at INFO: only with -v.
-    dask_level = logging.INFO if verbose else logging.ERROR if quiet else logging.WARNING
+    # dask.distributed logs every worker start and stop at INFO: only with -v.  Under
+    # --quiet nothing: a loaded machine's teardown races log heartbeat ERRORs that
+    # change no result (a failure that matters reaches moonshine as an exception).
+    dask_level = logging.INFO if verbose else logging.CRITICAL if quiet else logging.WARNING
 
     def summary(rec):
         log.info("%s: %s in %.2f s (key %s) -> %s", rec["name"],
