@@ -352,7 +352,11 @@ def solve(ne, grid, rec, tick=None):
 
 
 def _solve_levels(A, y_levels, sigma_levels, grid, rec, bar, executor=None):
-    """Plain (white-noise) reconstructions for every noise level, one pass over ``A``."""
+    """Plain (white-noise) reconstructions for every noise level, one pass over ``A``.
+
+    Returns ``x_hat``, ``x_std`` (levels x bands x pixels), the diagnostics per level and
+    the first level's normal equations (for :func:`identifiability`).
+    """
     n_levels, n_bands, n_obs = y_levels.shape
     ne_all = _normal_equations(A, y_levels.reshape(n_levels * n_bands, n_obs),
                                sigma_levels.ravel(), executor, budget_gb=rec.memory_budget_gb)
@@ -362,7 +366,7 @@ def _solve_levels(A, y_levels, sigma_levels, grid, rec, bar, executor=None):
     for k in range(n_levels):
         x_hat[k], x_std[k], d = solve(_split(ne_all, k, n_bands), grid, rec, bar.update)
         diags.append(d)
-    return x_hat, x_std, diags
+    return x_hat, x_std, diags, _split(ne_all, 0, n_bands)
 
 
 def cloud_covariance(exp, grid, x_surface):
@@ -432,14 +436,15 @@ def _solve_marginalized(tr, ob, y_levels, sigma_levels, grid, rec, covs, bar, po
                         rho):
     """Reconstructions with the nightly cloud deviations marginalized out, per band: Eq. 3
     (``rho`` None), or with deviations correlated ``rho`` per day across nights (explicit
-    normal equations only; the config refuses it over the memory budget)."""
+    normal equations only; the config refuses it over the memory budget).  Returned as
+    :func:`_solve_levels` returns, the normal equations those of the first level and band."""
     from .inference.marginal import covariance_factor, persistent_normal_equations
 
     n_levels, n_bands, _ = y_levels.shape
     A, bins = tr["A"], tr["bin"][:]
     x_hat = np.empty((n_levels, n_bands, grid.n_pix))
     x_std = np.empty_like(x_hat)
-    diags, factors = [], {}
+    diags, factors, first = [], {}, None
     for k in range(n_levels):
         d_k = []
         for b in range(n_bands):
@@ -457,8 +462,9 @@ def _solve_marginalized(tr, ob, y_levels, sigma_levels, grid, rec, covs, bar, po
             xb, sb, d = solve(ne, grid, rec, bar.update)
             x_hat[k, b], x_std[k, b] = xb[0], sb[0]
             d_k.append(d)
+            first = ne if first is None else first
         diags.append(merge_band_diagnostics(d_k))
-    return x_hat, x_std, diags
+    return x_hat, x_std, diags, first
 
 
 def merge_band_diagnostics(ds):
@@ -552,7 +558,7 @@ def level_covariances(exp, grid, tr, y_levels, sigma_levels, pool, executor):
     return covs, infos
 
 
-@stage("reconstruct", "4", upstream=("transfer", "observe"),
+@stage("reconstruct", "5", upstream=("transfer", "observe"),
        sections=("reconstruction", "grid"))
 def reconstruct_stage(ctx, out):
     exp = ctx.exp
@@ -591,17 +597,20 @@ def reconstruct_stage(ctx, out):
             info["iid_extra_sigma"] = np.sqrt(var).tolist()
         out.attrs["sigma_t"] = json.dumps(_json_safe(infos))
         # The i.i.d. and baseline variants share one pass over A: white noise, one Gram.
-        x, s, d = _solve_levels(
+        x, s, d, ne = _solve_levels(
             tr["A"], np.concatenate([y_levels, ob["y_mean_levels"][:]]),
             np.concatenate([np.sqrt(sigma_levels**2 + cloud_var), ob["sigma_mean_levels"][:]]),
             grid, rec, bar, ctx.executor)
-        results["iid"] = x[:n_levels], s[:n_levels], d[:n_levels]
-        results["baseline"] = x[n_levels:], s[n_levels:], d[n_levels:]
+        results["iid"] = x[:n_levels], s[:n_levels], d[:n_levels], ne
+        results["baseline"] = x[n_levels:], s[n_levels:], d[n_levels:], ne
     else:
         results["plain"] = _solve_levels(tr["A"], y_levels, sigma_levels, grid, rec, bar,
                                          ctx.executor)
     bar.close()
-    x_hat, x_std, diags = results[variants[0]]
+    x_hat, x_std, diags, ne = results[variants[0]]
+    res = identifiability(ne, grid, diags[0]["gaussian_strength"])
+    if res is not None:
+        write_resolution(out, res)
     out["x_hat"] = x_hat[0]
     out["x_std"] = x_std[0]
     out["x_hat_levels"] = x_hat
@@ -740,17 +749,42 @@ def cloud_statistics(sc, ob, bins, grid):
             "softness": float(sc.attrs["softness"])}
 
 
-def identifiability(A, grid, strength):
-    """Resolution matrix ``R = Sigma A^T A / eta^2`` of the white-noise Gaussian model.
+def identifiability(ne, grid, strength):
+    """Resolution matrix ``R`` of the Gaussian posterior a reconstruction solved: its
+    normal equations ``ne`` (white noise, or the clouds marginalized) and its strength.
 
-    Returns ``(resolution, summary)`` or None on grids too large for a dense ``R``.
+    None where no dense ``R`` is made: grids over ``identifiability.MAX_PIXELS``, or
+    the matrix-free path (no normal matrix within the memory budget).
     """
-    from .identifiability import MAX_PIXELS, resolution_from_transfer, summary
+    from .identifiability import MAX_PIXELS, resolution
+    from .inference import operators as op
+    from .inference.priors import gaussian_precision
 
-    if grid.n_pix > MAX_PIXELS or A.shape[0] == 0:
+    if grid.n_pix > MAX_PIXELS or isinstance(ne, op.StreamedNormalEquations):
         return None
-    res = resolution_from_transfer(A, grid, float(np.ravel(strength)[0]))
-    return res, summary(res, grid)
+    return resolution(ne, gaussian_precision(*grid.differences()),
+                      float(np.ravel(strength)[0]), grid=grid)
+
+
+#: The arrays of :func:`identifiability.resolution` kept in the reconstruct file.
+RESOLUTION_ARRAYS = ("diag", "psf", "pixels", "spread_deg", "peak_offset_deg")
+
+
+def write_resolution(out, res):
+    """Store a resolution summary in a stage file: ``resolution_<name>`` datasets and a
+    ``resolution`` attribute (``dof``, ``strength``, ``alpha``)."""
+    for name in RESOLUTION_ARRAYS:
+        out[f"resolution_{name}"] = res[name]
+    out.attrs["resolution"] = json.dumps({k: float(res[k]) for k in ("dof", "strength",
+                                                                     "alpha")})
+
+
+def read_resolution(f):
+    """The resolution summary :func:`write_resolution` stored, or None."""
+    if "resolution_diag" not in f:
+        return None
+    return {**{n: f[f"resolution_{n}"][:] for n in RESOLUTION_ARRAYS},
+            **json.loads(f.attrs["resolution"])}
 
 
 def write_fits(path, grid, x, band_names, what):
@@ -823,16 +857,18 @@ def report_stage(ctx, out):
     if "y_mean_clean" in ob:
         metrics["clouds"] = cloud_statistics(sc, ob, tr["bin"][:], grid)
     bar.update()
-    res = identifiability(tr["A"], grid, diags[0]["gaussian_strength"])
+    res = read_resolution(rc)
     if res is not None:
-        metrics["identifiability"] = res[1]
+        from .identifiability import summary
+
+        metrics["identifiability"] = summary(res, grid)
     bar.update()
 
     def build(tmp):
         if exp.output.figures and res is not None:
             from .identifiability import resolution_figure
 
-            resolution_figure(tmp / "figures" / "resolution.png", grid, res[0])
+            resolution_figure(tmp / "figures" / "resolution.png", grid, res)
         if exp.output.figures:
             write_figures(tmp / "figures", exp, grid, tr, eph, ob, x_true, x_hat_l[0],
                           x_std_l[0], runs[0], seen)

@@ -46,6 +46,31 @@ def test_run_succeeds_and_writes_results(ci_run):
         assert (out / "figures" / f"{fig}.png").stat().st_size > 10_000
 
 
+def test_resolution_is_that_of_the_transfer_matrix(ci_run):
+    """The reconstruct stage keeps the resolution of the normal equations it solved; the
+    same R from the transfer file's rows (an independent accumulation) at the strength
+    metrics.json reports, and the report's summary of it."""
+    import numpy as np
+
+    from moonshine.config import load
+    from moonshine.identifiability import resolution_from_transfer
+
+    work, first, _ = ci_run
+    assert first.returncode == 0, first.stderr
+    m = json.loads((work / "results" / "ci-small" / "metrics.json").read_text())
+    (rec,), (tr,) = ((work / "cache" / s).glob("*.h5") for s in ("reconstruct", "transfer"))
+    with h5py.File(rec, "r") as f, h5py.File(tr, "r") as t:
+        stored = {k: f[f"resolution_{k}"][:] for k in ("diag", "psf", "pixels")}
+        strength = json.loads(f.attrs["resolution"])["strength"]
+        solved = json.loads(f.attrs["diagnostics"])[0]["gaussian_strength"]
+        ref = resolution_from_transfer(t["A"][:], load(CONFIG).grid.build(), strength,
+                                       pixels=stored["pixels"])
+    assert np.allclose(stored["diag"], ref["diag"], atol=1e-9)
+    assert np.allclose(stored["psf"], ref["psf"], atol=1e-9)
+    assert m["identifiability"]["dof"] == pytest.approx(ref["dof"], rel=1e-9)
+    assert strength == pytest.approx(float(np.ravel(solved)[0]), rel=1e-12)
+
+
 def test_results_and_cache_files_follow_the_umask(ci_run):
     """Published results and cache files get the modes ``mkdir`` and ``open`` would give
     (temporary folders and files are private until renamed into place)."""
