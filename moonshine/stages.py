@@ -753,14 +753,16 @@ def identifiability(ne, grid, strength):
     """Resolution matrix ``R`` of the Gaussian posterior a reconstruction solved: its
     normal equations ``ne`` (white noise, or the clouds marginalized) and its strength.
 
-    None where no dense ``R`` is made: grids over ``identifiability.MAX_PIXELS``, or
-    the matrix-free path (no normal matrix within the memory budget).
+    None where no dense ``R`` is made: no observations, grids over
+    ``identifiability.MAX_PIXELS``, or the matrix-free path (no normal matrix within the
+    memory budget).
     """
     from .identifiability import MAX_PIXELS, resolution
     from .inference import operators as op
     from .inference.priors import gaussian_precision
 
-    if grid.n_pix > MAX_PIXELS or isinstance(ne, op.StreamedNormalEquations):
+    if (grid.n_pix > MAX_PIXELS or isinstance(ne, op.StreamedNormalEquations)
+            or ne.n_obs == 0):
         return None
     return resolution(ne, gaussian_precision(*grid.differences()),
                       float(np.ravel(strength)[0]), grid=grid)
