@@ -165,9 +165,14 @@ def visibility_figure(path, grid, x_true, rows, labels):
     return _save(fig, path)
 
 
-def clouds_figure(path, grid, cover_bins, x_mean, x_variants, runs, variants, seen):
-    """Fig. 6: two nights' cloud cover, the mean-cloud truth and the three reconstructions."""
+def clouds_figure(path, grid, cover_bins, x_mean, x_variants, runs, variants, seen,
+                  uniform_psnr_db=None):
+    """Fig. 6: two nights' cloud cover, the mean-cloud truth and the three reconstructions;
+    ``uniform_psnr_db``, the uniform fit to the cloudy data, is named in the suptitle."""
     fig, axes = plt.subplots(2, 3, figsize=(15, 6.4), constrained_layout=True)
+    if uniform_psnr_db is not None:
+        fig.suptitle(f"PSNR and r over the pixels scored; a uniform map fitted to the cloudy "
+                     f"data scores {uniform_psnr_db:.1f} dB", fontsize=10)
     for ax, i, tag in ((axes[0, 0], 0, "a"), (axes[0, 1], len(cover_bins) // 2, "b")):
         map_panel(ax, grid, cover_bins[i], f"({tag}) cloud cover, night {i}", cmap="Blues_r",
                   vmin=0, vmax=1, label="cover")

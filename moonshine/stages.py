@@ -879,7 +879,8 @@ def report_stage(ctx, out):
 
                 plots.clouds_figure(tmp / "figures" / "clouds.png", grid, sc["cover_bins"][:],
                                     x_true[0], rc["x_hat_variants"][:, 0, 0], runs,
-                                    json.loads(rc.attrs["variants"]), seen)
+                                    json.loads(rc.attrs["variants"]), seen,
+                                    metrics["uniform_fit"]["psnr_db"])
         bar.update()
         with h5py.File(tmp / "reconstruction.h5", "w") as f:
             for name, data in (("x_hat", x_hat_l[0]), ("x_std", x_std_l[0]),
