@@ -154,9 +154,8 @@ def _result_summary(path):
             head += (f" over the {m['n_pixels_scored']} pixels scored ({m['n_pixels_seen']} "
                      f"of {m['n_pixels']} seen)" if "n_pixels_scored" in m else
                      f" over the pixels seen ({m['n_pixels_seen']} of {m['n_pixels']})")
-        flat = m.get("uniform_fit", {}).get("psnr_db", m.get("uniform_fit_psnr_db"))
-        if flat is not None:
-            head += f" (a uniform map fitted to the data: {flat:.2f} dB)"
+        if "uniform_fit" in m:
+            head += f" (a uniform map fitted to the data: {m['uniform_fit']['psnr_db']:.2f} dB)"
     runs = len(m.get("runs", []))
     return head + (f"; {runs} runs in metrics.json" if runs else "") + "; figures in " + \
         str(Path(path).parent / "figures")

@@ -351,11 +351,11 @@ def solve(ne, grid, rec, tick=None):
     return sm.x, g.std, diag
 
 
-def _solve_levels(A, y_levels, sigma_levels, grid, rec, bar, executor=None):
+def _solve_levels(A, y_levels, sigma_levels, grid, rec, bar, executor=None, inspect=None):
     """Plain (white-noise) reconstructions for every noise level, one pass over ``A``.
 
-    Returns ``x_hat``, ``x_std`` (levels x bands x pixels), the diagnostics per level and
-    the first level's normal equations (for :func:`identifiability`).
+    ``inspect(ne, diagnostics)``, if given, sees the first level's normal equations and
+    solve (while they are in memory).
     """
     n_levels, n_bands, n_obs = y_levels.shape
     ne_all = _normal_equations(A, y_levels.reshape(n_levels * n_bands, n_obs),
@@ -364,9 +364,12 @@ def _solve_levels(A, y_levels, sigma_levels, grid, rec, bar, executor=None):
     x_std = np.empty_like(x_hat)
     diags = []
     for k in range(n_levels):
-        x_hat[k], x_std[k], d = solve(_split(ne_all, k, n_bands), grid, rec, bar.update)
+        ne = _split(ne_all, k, n_bands)
+        x_hat[k], x_std[k], d = solve(ne, grid, rec, bar.update)
         diags.append(d)
-    return x_hat, x_std, diags, _split(ne_all, 0, n_bands)
+        if inspect and k == 0:
+            inspect(ne, d)
+    return x_hat, x_std, diags
 
 
 def cloud_covariance(exp, grid, x_surface):
@@ -433,18 +436,18 @@ def marginal_equations(A, y, bins, eta, cov, pool, executor, budget_gb):
 
 
 def _solve_marginalized(tr, ob, y_levels, sigma_levels, grid, rec, covs, bar, pool, executor,
-                        rho):
+                        rho, inspect=None):
     """Reconstructions with the nightly cloud deviations marginalized out, per band: Eq. 3
     (``rho`` None), or with deviations correlated ``rho`` per day across nights (explicit
-    normal equations only; the config refuses it over the memory budget).  Returned as
-    :func:`_solve_levels` returns, the normal equations those of the first level and band."""
+    normal equations only; the config refuses it over the memory budget).  ``inspect`` as
+    for :func:`_solve_levels`, on the first level's first band."""
     from .inference.marginal import covariance_factor, persistent_normal_equations
 
     n_levels, n_bands, _ = y_levels.shape
     A, bins = tr["A"], tr["bin"][:]
     x_hat = np.empty((n_levels, n_bands, grid.n_pix))
     x_std = np.empty_like(x_hat)
-    diags, factors, first = [], {}, None
+    diags, factors = [], {}
     for k in range(n_levels):
         d_k = []
         for b in range(n_bands):
@@ -462,9 +465,10 @@ def _solve_marginalized(tr, ob, y_levels, sigma_levels, grid, rec, covs, bar, po
             xb, sb, d = solve(ne, grid, rec, bar.update)
             x_hat[k, b], x_std[k, b] = xb[0], sb[0]
             d_k.append(d)
-            first = ne if first is None else first
+            if inspect and k == b == 0:
+                inspect(ne, d)
         diags.append(merge_band_diagnostics(d_k))
-    return x_hat, x_std, diags, first
+    return x_hat, x_std, diags
 
 
 def merge_band_diagnostics(ds):
@@ -483,8 +487,8 @@ def merge_band_diagnostics(ds):
 
 def row_sums(A):
     """``A 1`` in row chunks: each row's signal from a uniform unit map."""
-    return np.concatenate([np.asarray(A[lo:lo + 4096]).sum(axis=1)
-                           for lo in range(0, A.shape[0], 4096)])
+    return np.concatenate([np.zeros(0)] + [np.asarray(A[lo:lo + 4096]).sum(axis=1)
+                                           for lo in range(0, A.shape[0], 4096)])
 
 
 def uniform_fit_levels(sums, y, sigma=None):
@@ -495,10 +499,17 @@ def uniform_fit_levels(sums, y, sigma=None):
     sigma = np.ones_like(y) if sigma is None else np.atleast_2d(sigma)
     levels = []
     for yb, sb in zip(y, sigma, strict=True):
-        ok = np.isfinite(yb)
+        ok = np.isfinite(yb) & np.isfinite(sb) & (sb > 0)  # the rows a reconstruction uses
         a, z = sums[ok] / sb[ok], yb[ok] / sb[ok]
         levels.append(float(a @ z / max(a @ a, 1e-300)))
     return np.array(levels)
+
+
+def uniform_levels(ne):
+    """Per band, the least-squares albedo of a uniform map from white-noise normal
+    equations: ``1^T A^T y_b / 1^T A^T A 1`` (one product on the matrix-free path)."""
+    one = np.ones((ne.n_pix, 1))
+    return ne.Aty.sum(axis=0) / max(float(one[:, 0] @ (ne.AtA @ one)[:, 0]), 1e-300)
 
 
 def uniform_level(A, y):
@@ -572,7 +583,14 @@ def reconstruct_stage(ctx, out):
         variants = ["marginalized", "iid", "baseline"]
     bar = ctx.progress("reconstruct", n_levels * len(variants) * solve_steps(rec, n_bands),
                        unit="steps")
-    results = {}
+    results, found = {}, {}
+
+    def resolve(ne, d):  # the resolution of the main variant's first solve
+        found["resolution"] = identifiability(ne, grid, d["gaussian_strength"])
+
+    def level(ne, d):  # the uniform fit to the first level's data (white noise)
+        found["uniform_level"] = uniform_levels(ne)
+
     if rec.marginalize is not None:
         with ThreadPoolExecutor(2) as pool:
             covs, infos = level_covariances(exp, grid, tr, y_levels, sigma_levels, pool,
@@ -580,7 +598,7 @@ def reconstruct_stage(ctx, out):
             rho = persistence_rho(exp)
             results["marginalized"] = _solve_marginalized(tr, ob, y_levels, sigma_levels, grid,
                                                           rec, covs, bar, pool, ctx.executor,
-                                                          rho)
+                                                          rho, inspect=resolve)
         for info in infos:
             info["persistence_rho_per_day"] = rho
         # i.i.d. treatment (Fig. 6e): the clouds' mean variance per observation is added to
@@ -597,20 +615,21 @@ def reconstruct_stage(ctx, out):
             info["iid_extra_sigma"] = np.sqrt(var).tolist()
         out.attrs["sigma_t"] = json.dumps(_json_safe(infos))
         # The i.i.d. and baseline variants share one pass over A: white noise, one Gram.
-        x, s, d, ne = _solve_levels(
+        x, s, d = _solve_levels(
             tr["A"], np.concatenate([y_levels, ob["y_mean_levels"][:]]),
             np.concatenate([np.sqrt(sigma_levels**2 + cloud_var), ob["sigma_mean_levels"][:]]),
-            grid, rec, bar, ctx.executor)
-        results["iid"] = x[:n_levels], s[:n_levels], d[:n_levels], ne
-        results["baseline"] = x[n_levels:], s[n_levels:], d[n_levels:], ne
+            grid, rec, bar, ctx.executor, inspect=level)
+        results["iid"] = x[:n_levels], s[:n_levels], d[:n_levels]
+        results["baseline"] = x[n_levels:], s[n_levels:], d[n_levels:]
     else:
         results["plain"] = _solve_levels(tr["A"], y_levels, sigma_levels, grid, rec, bar,
-                                         ctx.executor)
+                                         ctx.executor,
+                                         inspect=lambda ne, d: (resolve(ne, d), level(ne, d)))
     bar.close()
-    x_hat, x_std, diags, ne = results[variants[0]]
-    res = identifiability(ne, grid, diags[0]["gaussian_strength"])
-    if res is not None:
-        write_resolution(out, res)
+    x_hat, x_std, diags = results[variants[0]]
+    if found["resolution"] is not None:
+        write_resolution(out, found["resolution"])
+    out.attrs["uniform_level"] = json.dumps(found["uniform_level"].tolist())
     out["x_hat"] = x_hat[0]
     out["x_std"] = x_std[0]
     out["x_hat_levels"] = x_hat
@@ -854,8 +873,8 @@ def report_stage(ctx, out):
     if len(runs) > 1:
         metrics["runs"] = runs
     # of the first noise level's data (with clouds, the cloudy data (e) and (f) invert)
-    metrics["uniform_fit"] = uniform_fit(uniform_fit_levels(row_sums(tr["A"]), ob["y_levels"][0]),
-                                         x_true, grid, coverage)
+    metrics["uniform_fit"] = uniform_fit(json.loads(rc.attrs["uniform_level"]), x_true, grid,
+                                         coverage)
     if "y_mean_clean" in ob:
         metrics["clouds"] = cloud_statistics(sc, ob, tr["bin"][:], grid)
     bar.update()

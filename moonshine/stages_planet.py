@@ -638,10 +638,10 @@ def planet_report_stage(ctx, out):
     seconds = {name: float(ctx.inputs[name].attrs.get("seconds", 0.0))
                for name in ctx.inputs.paths}
     metrics = {k: first[k] for k in ("psnr_db", "pearson_r", "ssim", "lon_profile_r", "regions",
-                                     "hemispheres", "uniform_fit_psnr_db", "n_observations",
-                                     "n_pixels_seen",
+                                     "hemispheres", "n_observations", "n_pixels_seen",
                                      "n_pixels_scored", "southernmost_latitude_seen_deg",
                                      "light_fraction_lat_30") if k in first}
+    metrics["uniform_fit"] = {"psnr_db": first["uniform_fit_psnr_db"]}  # as the other kinds'
     if "bands" in first:
         metrics["bands"] = first["bands"]
     metrics.update(

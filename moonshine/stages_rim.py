@@ -152,7 +152,7 @@ def rim_reconstruct_stage(ctx, out):
     bar = ctx.progress("realizations",
                        n_more * n_levels * S.solve_steps(exp.reconstruction, y_r.shape[2]),
                        unit="steps")
-    x_hat, _, diags, _ = S._solve_levels(ctx.inputs["transfer"]["A"],
+    x_hat, _, diags = S._solve_levels(ctx.inputs["transfer"]["A"],
                                       y_r.reshape((n_more * n_levels,) + y_r.shape[2:]), sigma,
                                       exp.grid.build(), exp.reconstruction, bar, ctx.executor)
     bar.close()

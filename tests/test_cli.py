@@ -137,13 +137,10 @@ def test_sigterm_unwinds_like_ctrl_c(tmp_path):
     assert not [p for p in tmp_path.rglob(".*") if not p.name.endswith(".lock")]
 
 
-@pytest.mark.parametrize("extra", ['"uniform_fit": {"psnr_db": 12.345}',
-                                   '"uniform_fit_psnr_db": 12.345'])
-def test_summary_names_the_uniform_fit(extra, tmp_path):
-    """Earthshine metrics nest the reference, planet metrics flatten it."""
+def test_summary_names_the_uniform_fit(tmp_path):
     from moonshine.cli import _result_summary
 
     path = tmp_path / "metrics.json"
-    path.write_text('{"psnr_db": 20.5, "pearson_r": 0.25, ' + extra + "}")
+    path.write_text('{"psnr_db": 20.5, "pearson_r": 0.25, "uniform_fit": {"psnr_db": 12.345}}')
     assert "PSNR 20.50 dB, r = 0.250 (a uniform map fitted to the data: 12.35 dB)" in \
         _result_summary(path)

@@ -71,6 +71,21 @@ def test_resolution_is_that_of_the_transfer_matrix(ci_run):
     assert strength == pytest.approx(float(np.ravel(solved)[0]), rel=1e-12)
 
 
+def test_uniform_fit_is_the_least_squares_level_of_the_observations(ci_run):
+    """metrics.json ``uniform_fit`` (from the normal equations) against ``s.y / s.s`` with
+    ``s = A 1`` from the transfer file and ``y`` from the observe file."""
+    import numpy as np
+
+    work, first, _ = ci_run
+    assert first.returncode == 0, first.stderr
+    m = json.loads((work / "results" / "ci-small" / "metrics.json").read_text())
+    (tr,), (ob,) = ((work / "cache" / s).glob("*.h5") for s in ("transfer", "observe"))
+    with h5py.File(tr, "r") as t, h5py.File(ob, "r") as o:
+        s, y = t["A"][:].sum(axis=1), o["y_levels"][0]
+    assert m["uniform_fit"]["albedo"] == pytest.approx((y @ s / (s @ s)).tolist(), rel=1e-9)
+    assert m["uniform_fit"]["psnr_db"] < m["psnr_db"]  # a week of data finds structure
+
+
 def test_results_and_cache_files_follow_the_umask(ci_run):
     """Published results and cache files get the modes ``mkdir`` and ``open`` would give
     (temporary folders and files are private until renamed into place)."""

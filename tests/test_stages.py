@@ -1,8 +1,10 @@
 """Stage helpers with exact answers."""
 
 import numpy as np
+import pytest
 
 from moonshine.grids import LatLonGrid
+from moonshine.inference import gaussian_precision
 from moonshine.stages import (
     merge_band_diagnostics,
     noise_sigma,
@@ -61,3 +63,36 @@ def test_uniform_fit_weights_rows_by_their_sigma_and_skips_gaps():
     levels = uniform_fit_levels(np.array([1.0, 2.0, 4.0]), np.array([[3.0, 2.0, np.nan]]),
                                 np.array([[1.0, 2.0, 1.0]]))
     assert np.allclose(levels, [2.0])
+
+
+def test_resolution_of_marginalized_normal_equations_is_that_of_the_whitened_system():
+    """stages.identifiability on Eq. 3's normal equations equals the resolution of the
+    rows whitened by the full block covariance C = blockdiag(A_i Sigma_t A_i^T) + eta^2 I,
+    built densely and factored whole (an independent path)."""
+    import scipy.linalg as sl
+
+    from moonshine.identifiability import resolution_from_transfer
+    from moonshine.inference import exponential_covariance, marginal_normal_equations
+    from moonshine.stages import identifiability
+
+    grid = LatLonGrid(8, 4)
+    rng = np.random.default_rng(3)
+    A = rng.random((30, grid.n_pix))
+    bins = np.repeat([0, 1, 2], 10)
+    eta = 0.05
+    sigma_t = exponential_covariance(grid, 0.1, 30.0)
+    ne = marginal_normal_equations(A, np.zeros(30), bins, eta, sigma_t=sigma_t)
+    C = sl.block_diag(*(A[bins == b] @ sigma_t @ A[bins == b].T for b in range(3)))
+    C += eta**2 * np.eye(30)
+    W = sl.solve_triangular(sl.cholesky(C, lower=True), A, lower=True)
+    res = identifiability(ne, grid, 0.3)
+    ref = resolution_from_transfer(W, grid, 0.3, pixels=res["pixels"])
+    np.testing.assert_allclose(res["diag"], ref["diag"], atol=1e-10)
+    np.testing.assert_allclose(res["psf"], ref["psf"], atol=1e-10)
+    # Clouds cost information: C >= eta^2 I, so at the same absolute prior (alpha) the
+    # white-noise rows A / eta resolve more (trace of R rises with A^T C^-1 A).
+    Q_trace = np.trace(gaussian_precision(*grid.differences()).toarray())
+    white = resolution_from_transfer(A / eta, grid, res["alpha"] * Q_trace
+                                     / np.trace((A / eta).T @ (A / eta)))
+    assert white["alpha"] == pytest.approx(res["alpha"])
+    assert white["dof"] > res["dof"] + 1.0
