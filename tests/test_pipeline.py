@@ -74,7 +74,6 @@ def test_resolution_is_that_of_the_transfer_matrix(ci_run):
 def test_uniform_fit_is_the_least_squares_level_of_the_observations(ci_run):
     """metrics.json ``uniform_fit`` (from the normal equations) against ``s.y / s.s`` with
     ``s = A 1`` from the transfer file and ``y`` from the observe file."""
-    import numpy as np
 
     work, first, _ = ci_run
     assert first.returncode == 0, first.stderr
