@@ -50,10 +50,9 @@ def map_panel(ax, grid, values, title, cmap="gray", vmin=None, vmax=None, label=
 def _extend(img, vmin, vmax):
     """Colour-bar arrows on the sides where values are clipped by ``vmin`` / ``vmax``."""
     v = np.ma.compressed(np.ma.masked_invalid(img))
-    low = vmin is not None and v.size and v.min() < vmin
-    high = vmax is not None and v.size and v.max() > vmax
-    return {(True, True): "both", (True, False): "min", (False, True): "max"}.get(
-        (bool(low), bool(high)), "neither")
+    low = vmin is not None and v.size > 0 and v.min() < vmin
+    high = vmax is not None and v.size > 0 and v.max() > vmax
+    return "both" if low and high else "min" if low else "max" if high else "neither"
 
 
 def clipped_note(x, vmin, vmax):
