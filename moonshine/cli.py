@@ -260,13 +260,9 @@ def stages(config, cache_dir):
 def plan_cmd(config, budget, nights, cache_dir, quiet):
     """Choose the K times (or nights) that most reduce the map's posterior uncertainty."""
     from .cache import CacheError
-    from .pipeline import CHAINS
     from .planner import comparison_table, run_plan
 
     exp = _load(config)
-    if "scene" not in CHAINS[exp.kind]:  # the plan scores candidate times' transfer rows
-        _fail(f"plan does not apply to kind {exp.kind} (its stages: "
-              f"{', '.join(CHAINS[exp.kind])}): it chooses observing times; use moonshine run")
     warnings.formatwarning = lambda msg, cat, *a, **k: f"warning: {msg}\n"
     try:
         m = run_plan(exp, cache_dir, budget=budget, nights=nights,

@@ -273,9 +273,13 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
     from .config import Plan
     from .identifiability import summary
     from .inference.priors import gaussian_precision
-    from .pipeline import plan_dir, run, silent
+    from .pipeline import CHAINS, plan_dir, run, silent
     from .stages_planet import evenly_spread
 
+    if "scene" not in CHAINS[exp.kind]:  # the plan scores candidate times' transfer rows
+        raise ValueError(f"plan does not apply to kind {exp.kind} (its stages: "
+                         f"{', '.join(CHAINS[exp.kind])}): it chooses observing times; use "
+                         "moonshine run")
     cfg = exp.plan or Plan()
     S.check_replaceable(plan_dir(exp))  # before the work, not after
     budget = budget if budget is not None else cfg.budget
