@@ -101,6 +101,9 @@ def _earthshine_transfer(ctx, out, eph, idx, grid):
     if exp.target.brdf.model != "hapke":
         raise ValueError(f"target.brdf.model: {exp.target.brdf.model!r}: the earthshine kernel "
                          "uses the lunar Hapke model (model: hapke)")
+    if exp.scene.brdf.model != "lambert":  # the kernel's Earth is Lambertian (paper Sec. 4.1)
+        raise ValueError(f"scene.brdf.model: {exp.scene.brdf.model!r}: the earthshine kernel "
+                         "models the Earth as Lambertian (model: lambert)")
     lat, lon = earthshine.lunar_points(
         exp.target.sample_points if exp.target.sample_points == "bbso10"
         else [(p.lat_deg, p.lon_deg) for p in exp.target.sample_points])
@@ -512,11 +515,6 @@ def uniform_levels(ne):
     return ne.Aty.sum(axis=0) / max(float(one[:, 0] @ (ne.AtA @ one)[:, 0]), 1e-300)
 
 
-def uniform_level(A, y):
-    """Least-squares albedo of a uniform map fitted to ``y`` ``(n_obs,)``."""
-    return float(uniform_fit_levels(row_sums(A), y)[0])
-
-
 def uniform_fit(levels, x_true, grid, coverage):
     """The no-structure reference: the uniform map of ``levels`` (per band, from
     :func:`uniform_fit_levels`), scored as a reconstruction.
@@ -530,21 +528,21 @@ def uniform_fit(levels, x_true, grid, coverage):
             "all_pixels_psnr_db": m["all_pixels"]["psnr_db"]}
 
 
-def pilot_surface(exp, grid, A, y, sigma, bins, pool, executor):
+def pilot_surface(exp, grid, A, y, sigma, bins, pool, executor, level):
     """Surface albedo ``(n_pix,)`` for ``Sigma_t``'s contrast, from the data alone.
 
     The deviations scale with ``albedo - x_surface`` and the surface is the unknown, so
-    the truth must not enter: a plug-in in two steps.  The best uniform map gives a
-    first surface and ``Sigma_t``; the Gaussian marginalized posterior mean under it,
-    converted back by :func:`clouds.surface_from_mean_map`, is the surface used.  On
+    the truth must not enter: a plug-in in two steps.  The best uniform map (albedo
+    ``level``, :func:`uniform_fit_levels`) gives a first surface and ``Sigma_t``; the
+    Gaussian marginalized posterior mean under it, converted back by
+    :func:`clouds.surface_from_mean_map`, is the surface used.  On
     earth-clouds the result is within 0.02 dB of one built on the true surface.
     """
     from .clouds import surface_from_mean_map
     from .inference.priors import gaussian_precision
 
     c = exp.scene.clouds
-    level = np.full(grid.n_pix, uniform_level(A, y))
-    x0 = surface_from_mean_map(level, grid, c.mean_cover, c.albedo)
+    x0 = surface_from_mean_map(np.full(grid.n_pix, level), grid, c.mean_cover, c.albedo)
     covs, _ = cloud_covariance(exp, grid, x0[None])
     ne = marginal_equations(A, y, bins, sigma, covs[0], pool, executor,
                             exp.reconstruction.memory_budget_gb)
@@ -559,10 +557,13 @@ def level_covariances(exp, grid, tr, y_levels, sigma_levels, pool, executor):
         covs, info = cloud_covariance(exp, grid, np.zeros((n_bands, grid.n_pix)))
         return [covs] * n_levels, [dict(info) for _ in range(n_levels)]
     A, bins = tr["A"], tr["bin"][:]
+    sums = row_sums(A)
     covs, infos = [], []
     for k in range(n_levels):
+        levels = uniform_fit_levels(sums, y_levels[k])
         surface = np.stack([pilot_surface(exp, grid, A, y_levels[k, b], sigma_levels[k, b],
-                                          bins, pool, executor) for b in range(n_bands)])
+                                          bins, pool, executor, levels[b])
+                            for b in range(n_bands)])
         c_k, info = cloud_covariance(exp, grid, surface)
         covs.append(c_k)
         infos.append({**info, "surface": "estimated from the data (stages.pilot_surface)"})

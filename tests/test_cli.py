@@ -144,3 +144,17 @@ def test_summary_names_the_uniform_fit(tmp_path):
     path.write_text('{"psnr_db": 20.5, "pearson_r": 0.25, "uniform_fit": {"psnr_db": 12.345}}')
     assert "PSNR 20.50 dB, r = 0.250 (a uniform map fitted to the data: 12.35 dB)" in \
         _result_summary(path)
+
+
+def test_earthshine_refuses_a_scene_brdf_its_kernel_ignores(tmp_path):
+    """The earthshine kernel's Earth is Lambertian: another scene.brdf would be ignored."""
+    import yaml
+
+    cfg = yaml.safe_load(CI.read_text())
+    cfg["scene"]["brdf"] = {"model": "minnaert", "params": {"k": 0.72}}
+    path = tmp_path / "minnaert.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    r = run_cli("simulate", path, "--until", "transfer", "--cache-dir", tmp_path / "c",
+                cwd=tmp_path)
+    line = _one_line_error(r)
+    assert "scene.brdf.model: 'minnaert'" in line and "lambert" in line
