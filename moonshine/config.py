@@ -15,6 +15,7 @@ from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import (
+    AfterValidator,
     BaseModel,
     BeforeValidator,
     ConfigDict,
@@ -27,6 +28,7 @@ from pydantic import (
 )
 
 from .ephemeris import SITES
+from .transport.sculpture import SCENES
 
 #: DE421 covers 1899-07-29 to 2053-10-09; moonshine accepts whole years inside it.
 EPHEMERIS_SPAN = (datetime(1900, 1, 1, tzinfo=timezone.utc),
@@ -518,6 +520,16 @@ class Marginalize(Strict):
         return float(v)
 
 
+def _auto_or_positive(v):
+    """A prior strength: ``auto`` (chosen from the data) or a positive number."""
+    if v == "auto":
+        return v
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
+            math.isfinite(v) and v > 0):
+        raise ValueError("must be 'auto' or a positive number")
+    return float(v)
+
+
 class Reconstruction(Strict):
     prior: Literal["gaussian", "sparse"] = "sparse"
     exponent: Float = Field(0.8, gt=0, le=2)
@@ -532,15 +544,7 @@ class Reconstruction(Strict):
     tol: Float = Field(1e-4, gt=0, lt=1)
     marginalize: Marginalize | None = None
 
-    @field_validator("strength")
-    @classmethod
-    def _strength(cls, v):
-        if v == "auto":
-            return v
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
-                math.isfinite(v) and v > 0):
-            raise ValueError("must be 'auto' or a positive number")
-        return float(v)
+    _strength = field_validator("strength")(_auto_or_positive)
 
 
 class Observations(Strict):
@@ -555,6 +559,104 @@ class Observations(Strict):
     file: str
     strict: bool = False
     simulate: bool = False
+
+
+def _power_of_two(v):
+    if v & (v - 1):
+        raise ValueError("must be a power of two (1, 2, 4, 8, ...)")
+    return v
+
+
+def _faces(v):
+    if v not in (1, 2, 6):
+        raise ValueError("must be one of 1, 2, 6")
+    return v
+
+
+#: A HEALPix nside or supersampling factor: 1, 2, 4, ... up to ``le``.
+Pow2 = Annotated[Int, AfterValidator(_power_of_two)]
+
+
+class SculptureGrid(Strict):
+    """The lighting directions (the unknown x) of the sculpture experiment."""
+
+    kind: Literal["healpix"] = "healpix"
+    nside: Pow2 = Field(4, ge=1, le=512)
+
+
+class SculptureSphere(Strict):
+    camera_nside: Pow2 = Field(8, ge=1, le=512)
+    supersample: Pow2 = Field(4, ge=1, le=64)
+
+
+class SculpturePinhole(Strict):
+    radius_deg: Float = Field(5.0, gt=0, le=90)
+    units_per_direction: Int = Field(4, ge=1, le=1000)
+
+
+class SculptureCoded(Strict):
+    receivers_per_side: Int = Field(12, ge=1, le=1000)
+    mask_height: Float = Field(4.0, gt=0)
+    max_zenith_deg: Float = Field(60.0, ge=0, lt=90)
+    open_fraction: Float = Field(0.5, gt=0, le=1)
+    faces: Annotated[Int, AfterValidator(_faces)] = 6
+    supersample: Pow2 = Field(8, ge=1, le=64)
+
+    _fin = field_validator("mask_height")(_finite)
+
+
+class SculptureComplex(Strict):
+    n_balls: Int = Field(24, ge=0, le=10_000)
+    radius_range: list[Float] = Field(default_factory=lambda: [0.2, 0.6])
+    embed: Float = Field(0.2, ge=0, le=1)
+    n_camera: Int = Field(768, ge=1, le=1_000_000)
+    supersample: Pow2 = Field(4, ge=1, le=64)
+
+    @field_validator("radius_range")
+    @classmethod
+    def _range(cls, v):
+        if not (len(v) == 2 and math.isfinite(v[1]) and 0 < v[0] <= v[1]):
+            raise ValueError("must be [smallest, largest] ball radius, "
+                             "0 < smallest <= largest")
+        return v
+
+
+class SculptureTruth(Strict):
+    """The synthetic sky: a uniform sky plus a round sun of ``sun_radiance``."""
+
+    sun_lat_deg: Float = Field(35.0, ge=-90, le=90)
+    sun_lon_deg: Float = Field(40.0, ge=-360, le=360)
+    sun_radius_deg: Float = Field(8.0, gt=0, le=180)
+    sun_radiance: Float = Field(3.0, ge=0)
+
+    _fin = field_validator("sun_radiance")(_finite)
+
+
+class Sculpture(Strict):
+    """The ``sculpture`` section (``moonshine.sculpture_analysis``); every field optional.
+
+    ``noise_reference``: ``sphere`` gives every scene the sigma that makes the stated PSNR
+    on the convex sphere's image (one sensor for all scenes), ``self`` a per-scene PSNR.
+    """
+
+    grid: SculptureGrid = Field(default_factory=SculptureGrid)
+    albedo: Float = Field(0.5, gt=0, le=1)
+    scenes: list[Literal[SCENES]] = Field(default_factory=lambda: list(SCENES),
+                                          min_length=1)
+    scene_seed: Int = Field(0, ge=0)
+    sphere: SculptureSphere = Field(default_factory=SculptureSphere)
+    pinhole: SculpturePinhole = Field(default_factory=SculpturePinhole)
+    coded: SculptureCoded = Field(default_factory=SculptureCoded)
+    complex: SculptureComplex = Field(default_factory=SculptureComplex)
+    truth: SculptureTruth = Field(default_factory=SculptureTruth)
+    noise_reference: Literal["sphere", "self"] = "sphere"
+    priors: list[Literal["gaussian", "sparse"]] = Field(
+        default_factory=lambda: ["gaussian", "sparse"], min_length=1)
+    exponent: Float = Field(0.8, gt=0, le=2)
+    strength: Any = "auto"
+    max_iter: Int = Field(40, ge=1, le=1000)
+
+    _strength = field_validator("strength")(_auto_or_positive)
 
 
 class Plan(Strict):
@@ -597,7 +699,7 @@ class Experiment(Strict):
     reconstruction: Reconstruction = Field(default_factory=Reconstruction)
     output: Output = Field(default_factory=Output)
     observations: Observations | None = None
-    sculpture: dict | None = None
+    sculpture: Sculpture | None = None
     plan: Plan | None = None
     _base_dir: Path = PrivateAttr(default=Path("."))
 
@@ -662,14 +764,6 @@ class Experiment(Strict):
                     f"persistence_days, a coarser grid or a larger budget")
         return self
 
-    @field_validator("sculpture")
-    @classmethod
-    def _sculpture(cls, v):
-        from .sculpture_analysis import settings
-
-        settings(v)  # raises ValueError naming the field
-        return v
-
     @property
     def observers(self):
         """The observing sites as a list (one entry for a single site)."""
@@ -693,7 +787,14 @@ class Experiment(Strict):
 
 
 def _loc(err):
-    return ".".join(str(p) for p in err["loc"] if not str(p).startswith("function-"))
+    """A field's dotted name, list items by index (``sculpture.priors[0]``)."""
+    out = ""
+    for p in err["loc"]:
+        if isinstance(p, int):
+            out += f"[{p}]"
+        elif not p.startswith("function-"):
+            out += f".{p}" if out else p
+    return out
 
 
 _BOUNDS = {"less_than_equal": "<=", "greater_than_equal": ">=", "less_than": "<",
@@ -720,6 +821,9 @@ def _describe(err):
         return "must be a mapping of fields"
     if kind == "list_type":
         return "must be a list"
+    if kind == "too_short":
+        n = ctx.get("min_length")
+        return f"must have at least {n} item{'' if n == 1 else 's'}"
     if kind == "literal_error":
         return "must be " + msg.removeprefix("Input should be ")
     if msg.startswith("Value error, "):
@@ -733,9 +837,7 @@ def format_error(exc, path):
     err = errs[0]
     loc = _loc(err) or "(top level)"
     desc = _describe(err)
-    if desc.startswith(loc) and desc[len(loc):len(loc) + 1] in (".", ":", "[", " "):
-        text = desc  # the message names the field itself (sculpture.grid.nside: ...)
-    elif "input" in err and err["type"] != "missing" and not isinstance(err["input"], dict):
+    if "input" in err and err["type"] != "missing" and not isinstance(err["input"], dict):
         value = err["input"]
         shown = value.isoformat() if isinstance(value, date) else repr(value)
         text = f"{loc}: {shown} {desc}"

@@ -22,167 +22,16 @@ per-scene convention. Each reconstruction run also reports ``snr_db``, the PSNR 
 image at that ``sigma``.
 """
 
-import copy
-import math
 import time
 from pathlib import Path
 
 import numpy as np
 
+from moonshine.config import Sculpture
 from moonshine.grids import coarsen, make_grid, unit_vectors
 from moonshine.inference import accumulate, gaussian_posterior, gaussian_precision, row_chunks
 from moonshine.inference import sparse_map as _sparse_map
 from moonshine.transport import sculpture as sc
-
-DEFAULTS = {
-    "grid": {"kind": "healpix", "nside": 4},  # the lighting directions (the unknown x)
-    "albedo": 0.5,
-    "scenes": list(sc.SCENES),
-    "scene_seed": 0,
-    "sphere": {"camera_nside": 8, "supersample": 4},
-    "pinhole": {"radius_deg": 5.0, "units_per_direction": 4},
-    "coded": {"receivers_per_side": 12, "mask_height": 4.0, "max_zenith_deg": 60.0,
-              "open_fraction": 0.5, "faces": 6, "supersample": 8},
-    "complex": {"n_balls": 24, "radius_range": [0.2, 0.6], "embed": 0.2, "n_camera": 768,
-                "supersample": 4},
-    "truth": {"sun_lat_deg": 35.0, "sun_lon_deg": 40.0, "sun_radius_deg": 8.0,
-              "sun_radiance": 3.0},
-    "noise_reference": "sphere",  # 'sphere' (one absolute sigma for all scenes) or 'self'
-    "priors": ["gaussian", "sparse"],
-    "exponent": 0.8,
-    "strength": "auto",
-    "max_iter": 40,
-}
-
-
-PRIORS = ("gaussian", "sparse")
-
-_POW2 = "a power of two (1, 2, 4, 8, ...)"
-
-
-def _is_number(v):
-    """A finite int or float, not a bool (big ints never reach a float conversion)."""
-    return (not isinstance(v, bool) and isinstance(v, (int, float))
-            and (isinstance(v, int) or math.isfinite(v)))
-
-
-def _field(cfg, name):
-    """``(where, container, key)`` of a dotted field name of the settings."""
-    *parents, key = name.split(".")
-    for p in parents:
-        cfg = cfg[p]
-    return f"sculpture.{name}", cfg, key
-
-
-def _whole(cfg, name, lo, hi=None, pow2=False):
-    """Check a whole-number field and store it as an int (``4.0`` is 4)."""
-    where, d, k = _field(cfg, name)
-    v = d[k]
-    if not _is_number(v) or v != int(v):
-        raise ValueError(f"{where}: {v!r} must be a whole number")
-    if v < lo or (hi is not None and v > hi):
-        raise ValueError(f"{where}: {v!r} must be from {lo} to {hi}" if hi is not None
-                         else f"{where}: {v!r} must be >= {lo}")
-    if pow2 and int(v) & (int(v) - 1):
-        raise ValueError(f"{where}: {v!r} must be {_POW2}, at most {hi}")
-    d[k] = int(v)
-
-
-def _real(cfg, name, lo=None, hi=None, lo_open=False, hi_open=False):
-    """Check a finite number within ``lo``/``hi`` (open ends where said)."""
-    where, d, k = _field(cfg, name)
-    v = d[k]
-    if not _is_number(v):
-        raise ValueError(f"{where}: {v!r} must be a finite number")
-    if (lo is not None and (v <= lo if lo_open else v < lo)) or (
-            hi is not None and (v >= hi if hi_open else v > hi)):
-        if lo is not None and hi is not None:
-            span = f"in {'(' if lo_open else '['}{lo:g}, {hi:g}{')' if hi_open else ']'}"
-        elif lo is not None:
-            span = f"{'>' if lo_open else '>='} {lo:g}"
-        else:
-            span = f"{'<' if hi_open else '<='} {hi:g}"
-        raise ValueError(f"{where}: {v!r} must be {span}")
-
-
-def _one_of(cfg, name, allowed):
-    where, d, k = _field(cfg, name)
-    if isinstance(d[k], bool) or d[k] not in allowed:
-        raise ValueError(f"{where}: {d[k]!r} must be one of {', '.join(map(str, allowed))}")
-
-
-def _names(cfg, name, allowed):
-    """A non-empty list of names out of ``allowed``."""
-    where, d, k = _field(cfg, name)
-    if not isinstance(d[k], list) or not d[k]:
-        raise ValueError(f"{where}: {d[k]!r} must be a non-empty list of "
-                         f"{', '.join(allowed)}")
-    for i, v in enumerate(d[k]):
-        if not isinstance(v, str) or v not in allowed:
-            raise ValueError(f"{where}[{i}]: {v!r} must be one of {', '.join(allowed)}")
-
-
-def _check(cfg):
-    """Values that the experiment can run with; raises ValueError naming the field."""
-    _one_of(cfg, "grid.kind", ("healpix",))
-    _whole(cfg, "grid.nside", 1, 512, pow2=True)
-    _real(cfg, "albedo", 0, 1, lo_open=True)
-    _names(cfg, "scenes", sc.SCENES)
-    _whole(cfg, "scene_seed", 0)
-    _whole(cfg, "sphere.camera_nside", 1, 512, pow2=True)
-    for k in ("sphere", "coded", "complex"):
-        _whole(cfg, f"{k}.supersample", 1, 64, pow2=True)  # of the HEALPix lighting grid
-    _real(cfg, "pinhole.radius_deg", 0, 90, lo_open=True)
-    _whole(cfg, "pinhole.units_per_direction", 1, 1000)
-    _whole(cfg, "coded.receivers_per_side", 1, 1000)
-    _real(cfg, "coded.mask_height", 0, lo_open=True)
-    _real(cfg, "coded.max_zenith_deg", 0, 90, hi_open=True)
-    _real(cfg, "coded.open_fraction", 0, 1, lo_open=True)
-    _one_of(cfg, "coded.faces", (1, 2, 6))
-    _whole(cfg, "coded.faces", 1)
-    _whole(cfg, "complex.n_balls", 0, 10_000)
-    rr = cfg["complex"]["radius_range"]
-    if (not isinstance(rr, list) or len(rr) != 2 or not all(map(_is_number, rr))
-            or not 0 < rr[0] <= rr[1]):
-        raise ValueError(f"sculpture.complex.radius_range: {rr!r} must be [smallest, largest] "
-                         "ball radius, 0 < smallest <= largest")
-    _real(cfg, "complex.embed", 0, 1)
-    _whole(cfg, "complex.n_camera", 1, 1_000_000)
-    _real(cfg, "truth.sun_lat_deg", -90, 90)
-    _real(cfg, "truth.sun_lon_deg", -360, 360)
-    _real(cfg, "truth.sun_radius_deg", 0, 180, lo_open=True)
-    _real(cfg, "truth.sun_radiance", 0)
-    _one_of(cfg, "noise_reference", ("sphere", "self"))
-    _names(cfg, "priors", PRIORS)
-    _real(cfg, "exponent", 0, 2, lo_open=True)
-    v = cfg["strength"]
-    if v != "auto" and (not _is_number(v) or not v > 0):
-        raise ValueError(f"sculpture.strength: {v!r} must be 'auto' or a positive number")
-    _whole(cfg, "max_iter", 1, 1000)
-
-
-def settings(section=None):
-    """``DEFAULTS`` updated (one level deep) by a config section; unknown keys and values
-    the experiment cannot run with are errors (``ValueError`` naming the field)."""
-    out = copy.deepcopy(DEFAULTS)
-    if section is not None and not isinstance(section, dict):
-        raise ValueError("sculpture must be a mapping")
-    for key, value in (section or {}).items():
-        if key not in out:
-            raise ValueError(f"sculpture: unknown field {key!r}")
-        if isinstance(out[key], dict):
-            if not isinstance(value, dict):
-                raise ValueError(f"sculpture.{key}: {value!r} must be a mapping like "
-                                 f"{out[key]!r}")
-            unknown = set(value) - set(out[key])
-            if unknown:
-                raise ValueError(f"sculpture.{key}: unknown fields {sorted(map(str, unknown))}")
-            out[key].update(value)
-        else:
-            out[key] = value
-    _check(out)
-    return out
-
 
 # --- spectra ---------------------------------------------------------------------------
 
@@ -318,7 +167,7 @@ def evaluate(section, psnr_db_list, seed):
     {(scene, psnr, prior): map}, ``scenes`` {name: Scene}, ``grid``.
     """
     t_start = time.perf_counter()
-    cfg = settings(section)
+    cfg = Sculpture.model_validate(section or {}).model_dump(mode="json")
     grid = make_grid(**cfg["grid"])
     scenes, build_s = build_scenes(cfg, grid)
     x_true = sky_lighting(grid, **cfg["truth"])
@@ -376,7 +225,8 @@ def evaluate(section, psnr_db_list, seed):
 def run(section, psnr_db_list, seed, figures_dir=None):
     """Sculpture experiment: returns a JSON-ready metrics dict, writes figures if asked.
 
-    ``section``: the config section (see ``DEFAULTS``; missing fields take defaults);
+    ``section``: a :class:`moonshine.config.Sculpture` or a mapping of its fields (missing
+    fields take its defaults);
     ``psnr_db_list``: noise levels, dB (``sigma = max(y_ref) / 10**(psnr/20)``, ``y_ref`` the
     sphere's image unless ``noise_reference: self``); ``seed``: the noise seed (the scenes'
     own randomness is ``scene_seed``); ``figures_dir``: where ``sculpture.png``,

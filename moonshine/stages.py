@@ -1007,7 +1007,7 @@ def sculpture_stage(ctx, out):
     exp = ctx.exp
 
     def build(tmp):
-        metrics = run_sculpture(exp.sculpture or {}, exp.noise.levels, exp.noise.seed,
+        metrics = run_sculpture(exp.sculpture, exp.noise.levels, exp.noise.seed,
                                 tmp / "figures" if exp.output.figures else None)
         metrics.update(report_key=ctx.keys[ctx.name], **provenance(exp))
         metrics["seconds"] = {"sculpture": metrics["seconds"]}

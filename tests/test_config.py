@@ -65,7 +65,7 @@ BAD = [
     ("name .", lambda d: d.update(name="."), "name: '.' must not be only dots"),
     # Sculpture settings that used to pass validate and fail in the run.
     ("sculpture unknown prior", lambda d: d.update(kind="sculpture", sculpture={
-        "priors": ["laplace"]}), "sculpture.priors[0]: 'laplace' must be one of gaussian, sparse"),
+        "priors": ["laplace"]}), "sculpture.priors[0]: 'laplace' must be 'gaussian' or 'sparse'"),
     ("sculpture no prior", lambda d: d.update(kind="sculpture", sculpture={"priors": []}),
      "sculpture.priors"),
     ("sculpture nside 3", lambda d: d.update(kind="sculpture", sculpture={
@@ -266,3 +266,58 @@ def test_kind_defaults_for_observability():
     lim = exp.resolved_observability()
     assert (lim.min_target_altitude_deg, lim.max_sun_altitude_deg) == (20.0, -12.0)
     assert lim.max_illuminated_fraction is None
+
+
+def _sculpture_error(section):
+    """The one-line message for an experiment with this sculpture section."""
+    with pytest.raises(config.ValidationError) as err:
+        config.Experiment.model_validate({"name": "s", "kind": "sculpture",
+                                          "sculpture": section})
+    return config.format_error(err.value, "s.yaml")
+
+
+def test_sculpture_section_refuses_unknown_fields():
+    assert "sculpture.coded.open_fraktion: 0.3 is not a known key" in _sculpture_error(
+        {"coded": {"open_fraktion": 0.3}})
+    assert "sculpture.scenes[1]: 'mirror'" in _sculpture_error({"scenes": ["sphere", "mirror"]})
+    assert config.Sculpture(albedo=0.3).albedo == 0.3
+
+
+@pytest.mark.parametrize("section, message", [
+    ({"priors": ["laplace"]}, "sculpture.priors[0]: 'laplace' must be 'gaussian' or 'sparse'"),
+    ({"priors": []}, "sculpture.priors: [] must have at least 1 item"),
+    ({"grid": {"nside": 3}}, "sculpture.grid.nside: 3 must be a power of two"),
+    ({"grid": {"nside": True}}, "sculpture.grid.nside: True must be a whole number"),
+    ({"grid": {"kind": "latlon"}}, "sculpture.grid.kind"),
+    ({"sphere": {"camera_nside": 0}}, "sculpture.sphere.camera_nside"),
+    ({"complex": {"supersample": 3}}, "sculpture.complex.supersample"),
+    ({"coded": {"faces": 4}}, "sculpture.coded.faces: 4 must be one of 1, 2, 6"),
+    ({"coded": {"max_zenith_deg": 90}}, "sculpture.coded.max_zenith_deg"),
+    ({"coded": {"open_fraction": 0}}, "sculpture.coded.open_fraction"),
+    ({"coded": {"mask_height": float("inf")}}, "sculpture.coded.mask_height"),
+    ({"complex": {"n_balls": -1}}, "sculpture.complex.n_balls"),
+    ({"complex": {"radius_range": [0.2]}}, "sculpture.complex.radius_range: [0.2] must be"),
+    ({"complex": {"radius_range": [0.6, 0.2]}}, "sculpture.complex.radius_range"),
+    ({"pinhole": {"units_per_direction": 0}}, "sculpture.pinhole.units_per_direction"),
+    ({"truth": {"sun_radius_deg": float("nan")}}, "sculpture.truth.sun_radius_deg"),
+    ({"truth": {"sun_radiance": float("inf")}}, "sculpture.truth.sun_radiance"),
+    ({"scenes": []}, "sculpture.scenes"),
+    ({"albedo": 0}, "sculpture.albedo"),
+    ({"strength": 0}, "sculpture.strength"),
+    ({"max_iter": 0}, "sculpture.max_iter"),
+    ({"exponent": 3}, "sculpture.exponent"),
+    ({"scene_seed": -1}, "sculpture.scene_seed"),
+    ({"coded": 5}, "sculpture.coded: 5 must be a mapping"),
+])
+def test_sculpture_section_refuses_values_the_run_cannot_use(section, message):
+    """Caught on load (so by `moonshine validate`), not by a crash inside the run."""
+    text = _sculpture_error(section)
+    assert message in text and "\n" not in text
+
+
+def test_sculpture_section_stores_whole_numbers_as_ints():
+    cfg = config.Sculpture.model_validate(
+        {"grid": {"nside": 2.0}, "coded": {"faces": 2.0}, "strength": 1e-3}).model_dump()
+    assert cfg["grid"] == {"kind": "healpix", "nside": 2}
+    assert isinstance(cfg["grid"]["nside"], int) and isinstance(cfg["coded"]["faces"], int)
+    assert cfg["strength"] == 1e-3

@@ -154,51 +154,6 @@ def test_spectral_metrics_exact_case():
     assert sa.pearson_r(2 * x + 1, x) == pytest.approx(1.0)
 
 
-def test_settings_rejects_unknown_fields():
-    with pytest.raises(ValueError):
-        sa.settings({"coded": {"open_fraktion": 0.3}})
-    with pytest.raises(ValueError):
-        sa.settings({"scenes": ["sphere", "mirror"]})
-    assert sa.settings({"albedo": 0.3})["albedo"] == 0.3
-
-
-@pytest.mark.parametrize("section, message", [
-    ({"priors": ["laplace"]}, "sculpture.priors[0]: 'laplace' must be one of gaussian, sparse"),
-    ({"priors": []}, "sculpture.priors: [] must be a non-empty list"),
-    ({"grid": {"nside": 3}}, "sculpture.grid.nside: 3 must be a power of two"),
-    ({"grid": {"nside": True}}, "sculpture.grid.nside: True must be a whole number"),
-    ({"grid": {"kind": "latlon"}}, "sculpture.grid.kind"),
-    ({"sphere": {"camera_nside": 0}}, "sculpture.sphere.camera_nside"),
-    ({"complex": {"supersample": 3}}, "sculpture.complex.supersample"),
-    ({"coded": {"faces": 4}}, "sculpture.coded.faces: 4 must be one of 1, 2, 6"),
-    ({"coded": {"max_zenith_deg": 90}}, "sculpture.coded.max_zenith_deg"),
-    ({"coded": {"open_fraction": 0}}, "sculpture.coded.open_fraction"),
-    ({"complex": {"n_balls": -1}}, "sculpture.complex.n_balls"),
-    ({"complex": {"radius_range": [0.2]}}, "sculpture.complex.radius_range"),
-    ({"pinhole": {"units_per_direction": 0}}, "sculpture.pinhole.units_per_direction"),
-    ({"truth": {"sun_radius_deg": float("nan")}}, "sculpture.truth.sun_radius_deg"),
-    ({"scenes": []}, "sculpture.scenes"),
-    ({"albedo": 0}, "sculpture.albedo"),
-    ({"strength": 0}, "sculpture.strength"),
-    ({"max_iter": 0}, "sculpture.max_iter"),
-    ({"exponent": 3}, "sculpture.exponent"),
-    ({"scene_seed": -1}, "sculpture.scene_seed"),
-    ({"coded": 5}, "sculpture.coded: 5 must be a mapping"),
-])
-def test_settings_refuse_values_the_run_cannot_use(section, message):
-    """Caught by settings (so by `moonshine validate`), not by a crash inside evaluate."""
-    with pytest.raises(ValueError) as err:
-        sa.settings(section)
-    assert message in str(err.value) and "\n" not in str(err.value)
-
-
-def test_settings_store_whole_numbers_as_ints():
-    cfg = sa.settings({"grid": {"nside": 2.0}, "coded": {"faces": 2.0}, "strength": 1e-3})
-    assert cfg["grid"]["nside"] == 2 and isinstance(cfg["grid"]["nside"], int)
-    assert isinstance(cfg["coded"]["faces"], int) and cfg["strength"] == 1e-3
-    assert sa.settings(SMALL)["grid"] == {"kind": "healpix", "nside": 2}
-
-
 SMALL = {
     "grid": {"kind": "healpix", "nside": 2},
     "sphere": {"camera_nside": 4, "supersample": 4},
