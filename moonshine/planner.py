@@ -299,9 +299,7 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
     with h5py.File(paths["transfer"], "r") as tr, h5py.File(paths["ephemeris"], "r") as eph, \
             h5py.File(paths["scene"], "r") as sc:
         A_ds = tr["A"]
-        n_cand = A_ds.shape[0]
-        if n_cand == 0:
-            raise ValueError("no plausible times: every instant fails the observability limits")
+        n_cand = A_ds.shape[0]  # > 0: the transfer stage refuses an empty set of times
         A = np.asarray(A_ds[:], float)
         time_index = tr["time_index"][:]
         bins = tr["bin"][:]

@@ -35,8 +35,7 @@ def map_panel(ax, grid, values, title, cmap="gray", vmin=None, vmax=None, label=
     img = _image(grid, values)
     if mask is not None:
         img = np.ma.masked_where(~_image(grid, mask).astype(bool), img)
-    cm = plt.get_cmap(cmap).copy()
-    cm.set_bad("#d9c9a8")
+    cm = plt.get_cmap(cmap).with_extremes(bad="#d9c9a8")
     im = ax.imshow(img, extent=grid.extent_deg, origin="upper", cmap=cm, vmin=vmin, vmax=vmax,
                    interpolation="nearest", aspect="auto")
     degree_axes(ax, title)

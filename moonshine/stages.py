@@ -133,35 +133,6 @@ def _earthshine_transfer(ctx, out, eph, idx, grid):
     return idx[kept]
 
 
-def _planet_transfer(ctx, out, eph, idx, grid):
-    from .brdf import get_brdf
-    from .transport.planet import planet_matrix
-
-    exp = ctx.exp
-    body = exp.target.body
-    rot = eph[f"{body}_rot"][:][idx]
-    pos = eph[f"{body}_km"][:][idx]
-    to_sun = eph[f"sun_from_{body}_km"][:][idx]
-    to_obs = eph["observer_km"][:][idx] - pos
-    # GCRS -> body-fixed is the transpose of the stored body-fixed -> GCRS rotation.
-    s_bf = np.einsum("nji,nj->ni", rot, _unit(to_sun))
-    o_bf = np.einsum("nji,nj->ni", rot, _unit(to_obs))
-    brdf = get_brdf(exp.scene.brdf.model, **exp.scene.brdf.params)
-    from .ephemeris import RADIUS_KM
-
-    A = _create_A(out, len(idx), grid.n_pix, np.float64)
-    bar = ctx.progress("transfer", len(idx), unit="rows")
-    for lo in range(0, len(idx), ROW_CHUNK):
-        sl = slice(lo, min(lo + ROW_CHUNK, len(idx)))
-        A[sl] = planet_matrix(s_bf[sl], o_bf[sl], np.linalg.norm(to_sun[sl], axis=1),
-                              np.linalg.norm(to_obs[sl], axis=1), grid, RADIUS_KM[body], brdf,
-                              supersample=exp.grid.supersample)
-        bar.update(sl.stop - sl.start)
-    bar.close()
-    out.attrs["unit"] = "W m^-2 per unit albedo (disk-integrated irradiance at the observer)"
-    return idx
-
-
 @stage("transfer", "2", upstream=("ephemeris", "observability"),
        sections=("grid", "target", "scene.brdf"))
 def transfer_stage(ctx, out):

@@ -224,7 +224,41 @@ def _lon_lat_deg(v):
             np.degrees(np.arcsin(np.clip(v[:, 2], -1.0, 1.0))))
 
 
-@stage("transfer", "2", upstream=("ephemeris", "observability"),
+def _write_rows(ctx, out, eph, idx, grid, factor):
+    """Dataset ``A``: the disk-integrated irradiance per unit albedo at the times ``idx``
+    (:func:`moonshine.transport.planet.planet_matrix`), each row times its ``factor``.
+
+    Returns the Sun and observer directions in the body frame and A's column sums.
+    """
+    from .brdf import get_brdf
+    from .transport.planet import planet_matrix
+
+    exp = ctx.exp
+    body, brdf = exp.target.body, exp.scene.brdf
+    rot, pos = eph[f"{body}_rot"][:][idx], eph[f"{body}_km"][:][idx]
+    to_sun, to_obs = eph[f"sun_from_{body}_km"][:][idx], eph["observer_km"][:][idx] - pos
+    # GCRS -> body-fixed is the transpose of the stored body-fixed -> GCRS rotation.
+    s_bf = np.einsum("nji,nj->ni", rot, S._unit(to_sun))
+    o_bf = np.einsum("nji,nj->ni", rot, S._unit(to_obs))
+    model = get_brdf(brdf.model, **brdf.params)
+    A = S._create_A(out, len(idx), grid.n_pix, np.float64)
+    coverage = np.zeros(grid.n_pix)
+    bar = ctx.progress("transfer", len(idx), unit="rows")
+    for lo in range(0, len(idx), S.ROW_CHUNK):
+        sl = slice(lo, min(lo + S.ROW_CHUNK, len(idx)))
+        rows = factor[sl, None] * planet_matrix(
+            s_bf[sl], o_bf[sl], np.linalg.norm(to_sun[sl], axis=1),
+            np.linalg.norm(to_obs[sl], axis=1), grid, ephemeris.RADIUS_KM[body], model,
+            supersample=exp.grid.supersample)
+        A[sl] = rows
+        coverage += rows.sum(axis=0)
+        bar.update(sl.stop - sl.start)
+    bar.close()
+    out.attrs["unit"] = "W m^-2 per unit albedo (disk-integrated irradiance at the observer)"
+    return s_bf, o_bf, coverage
+
+
+@stage("transfer", "3", upstream=("ephemeris", "observability"),
        sections=("grid", "target", "scene.brdf", "noise.realizations"), kinds=KIND)
 def planet_transfer_stage(ctx, out):
     exp = ctx.exp
@@ -239,19 +273,11 @@ def planet_transfer_stage(ctx, out):
     chosen = [select_times(len(plausible), s, j) for _, j, s in entries]
     union = np.unique(np.concatenate(chosen)) if chosen else np.array([], np.int64)
     idx = plausible[union]
-    S._planet_transfer(ctx, out, eph, idx, grid)
-    A = out["A"]
     alpha = eph["phase_angle_deg"][:][idx]
     brdf = exp.scene.brdf
     factor = photometry.phase_correction(alpha, exp.target.phase_correction, brdf.model,
                                          brdf.params)
-    if exp.target.phase_correction is not None:
-        for lo in range(0, len(idx), S.ROW_CHUNK):
-            A[lo:lo + S.ROW_CHUNK] = A[lo:lo + S.ROW_CHUNK] * factor[lo:lo + S.ROW_CHUNK, None]
-    body = exp.target.body
-    rot, pos = eph[f"{body}_rot"][:][idx], eph[f"{body}_km"][:][idx]
-    o_bf = np.einsum("nji,nj->ni", rot, S._unit(eph["observer_km"][:][idx] - pos))
-    s_bf = np.einsum("nji,nj->ni", rot, S._unit(eph[f"sun_from_{body}_km"][:][idx]))
+    s_bf, o_bf, coverage = _write_rows(ctx, out, eph, idx, grid, factor)
     out["sub_observer_lon_deg"], out["sub_observer_lat_deg"] = _lon_lat_deg(o_bf)
     out["sub_solar_lon_deg"], out["sub_solar_lat_deg"] = _lon_lat_deg(s_bf)
     out["phase_angle_deg"] = alpha
@@ -259,9 +285,6 @@ def planet_transfer_stage(ctx, out):
     out["time_index"] = idx
     out["plausible_index"] = union  # row -> position in the list of plausible times
     out["bin"] = obs["bin"][:][idx]
-    coverage = np.zeros(grid.n_pix)
-    for lo in range(0, A.shape[0], 4096):
-        coverage += A[lo:lo + 4096].sum(axis=0)
     out["coverage"] = coverage
     rows = [np.searchsorted(union, c) for c in chosen]
     out["sampling_rows"] = np.concatenate(rows) if rows else np.array([], np.int64)
@@ -273,7 +296,7 @@ def planet_transfer_stage(ctx, out):
     out.attrs["n_rows"] = len(idx)
     out.attrs["n_pixels_seen"] = int(np.sum(coverage > 0))
     out.attrs["phase_correction"] = exp.target.phase_correction or "none"
-    out.attrs["summary"] = (f"A {A.shape[0]} x {A.shape[1]} over {len(samplings(exp))} "
+    out.attrs["summary"] = (f"A {len(idx)} x {grid.n_pix} over {len(samplings(exp))} "
                             f"sampling(s) x {n_real} realization(s) of "
                             f"{len(plausible)} plausible times; phase correction "
                             f"{exp.target.phase_correction or 'none'}")
