@@ -9,6 +9,7 @@ import math
 import numbers
 import os
 import re
+import reprlib
 from datetime import date, datetime, timezone
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -28,7 +29,7 @@ from pydantic import (
 )
 
 from .ephemeris import SITES
-from .transport.sculpture import SCENES
+from .transport import SCULPTURE_SCENES
 
 #: DE421 covers 1899-07-29 to 2053-10-09; moonshine accepts whole years inside it.
 EPHEMERIS_SPAN = (datetime(1900, 1, 1, tzinfo=timezone.utc),
@@ -88,7 +89,23 @@ def _number(v, what):
             else:
                 raise ValueError(f"must be {what}, written without quotes")
         raise ValueError(f"must be {what}")
+    if isinstance(v, float) and not math.isfinite(v):
+        raise ValueError(f"must be a finite {what.removeprefix('a ')}")
     return v
+
+
+def _in_range(v, lo, hi, lo_open=False):
+    """``v`` a finite number (not a bool) in ``[lo, hi]`` (``(lo, hi]`` if ``lo_open``).
+
+    An integer too large for a float is out of any range (``float()`` would overflow).
+    """
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    try:
+        v = float(v)
+    except OverflowError:
+        return False
+    return math.isfinite(v) and (v > lo if lo_open else v >= lo) and v <= hi
 
 
 #: An integer field: a YAML number with no fractional part (not true/false, not "24").
@@ -132,19 +149,11 @@ class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-def _finite(v):
-    if isinstance(v, float) and not math.isfinite(v):
-        raise ValueError("must be a finite number")
-    return v
-
-
 class Site(Strict):
     lat_deg: Float = Field(ge=-90, le=90)
     lon_deg: Float = Field(ge=-180, le=360)
     elevation_m: Float = Field(0.0, ge=-500, le=9000)
     name: str | None = None
-
-    _fin = field_validator("lat_deg", "lon_deg", "elevation_m")(_finite)
 
 
 class Observer(Strict):
@@ -152,8 +161,6 @@ class Observer(Strict):
     lat_deg: Float | None = Field(None, ge=-90, le=90)
     lon_deg: Float | None = Field(None, ge=-180, le=360)
     elevation_m: Float = Field(0.0, ge=-500, le=9000)
-
-    _fin = field_validator("lat_deg", "lon_deg", "elevation_m")(_finite)
 
     @model_validator(mode="after")
     def _one_kind(self):
@@ -225,8 +232,6 @@ class Observability(Strict):
     max_sun_altitude_deg: Float | None = Field(None, ge=-90, le=90)
     max_illuminated_fraction: Float | None = Field(None, ge=0, le=1)
 
-    _fin = field_validator("*")(_finite)
-
 
 #: Defaults per kind: the paper's Moon limits (Sec. 4.1); Mars needs a dark sky and
 #: a high planet but has no phase limit (its disk is always more than 84% lit).
@@ -238,11 +243,27 @@ OBSERVABILITY_DEFAULTS = {
 }
 
 
+def _power_of_two(v):
+    if v & (v - 1):
+        raise ValueError("must be a power of two (1, 2, 4, 8, ...)")
+    return v
+
+
+def _faces(v):
+    if v not in (1, 2, 6):
+        raise ValueError("must be one of 1, 2, 6")
+    return v
+
+
+#: A HEALPix nside or supersampling factor: 1, 2, 4, ... up to ``le``.
+Pow2 = Annotated[Int, AfterValidator(_power_of_two)]
+
+
 class Grid(Strict):
     kind: Literal["latlon", "healpix"] = "latlon"
     n_lon: Int | None = Field(None, ge=3, le=4096)
     n_lat: Int | None = Field(None, ge=2, le=2048)
-    nside: Int | None = Field(None, ge=1, le=512)
+    nside: Pow2 | None = Field(None, ge=1, le=512)
     supersample: Int = Field(1, ge=1, le=16)
 
     @model_validator(mode="after")
@@ -252,8 +273,6 @@ class Grid(Strict):
         if self.kind == "healpix":
             if self.nside is None:
                 raise ValueError("a healpix grid needs nside")
-            if self.nside & (self.nside - 1):
-                raise ValueError(f"nside {self.nside} must be a power of 2")
         return self
 
     def build(self):
@@ -319,8 +338,6 @@ class Orbit(Strict):
     star_radius_rsun: Float = Field(1.0, gt=0, le=2000)
     distance_pc: Float = Field(10.0, gt=0, le=1e5)
 
-    _fin = field_validator("*", mode="after")(_finite)
-
     @field_validator("periastron_time")
     @classmethod
     def _utc(cls, v):
@@ -358,9 +375,6 @@ class Spin(Strict):
     epoch: Any = None
     known: bool = True
     search: SpinSearch = Field(default_factory=SpinSearch)
-
-    _fin = field_validator("period_h", "obliquity_deg", "azimuth_deg",
-                           "prime_meridian_deg")(_finite)
 
     @field_validator("epoch")
     @classmethod
@@ -480,8 +494,7 @@ class Noise(Strict):
         if not values:
             raise ValueError("needs at least one PSNR value")
         for x in values:
-            if isinstance(x, bool) or not isinstance(x, (int, float)) or not (
-                    math.isfinite(x) and 0 < x <= 200):
+            if not _in_range(x, 0, 200, lo_open=True):
                 raise ValueError("must be a number of dB in (0, 200], or a list of them")
         return [float(x) for x in v] if isinstance(v, list) else float(v)
 
@@ -499,8 +512,7 @@ class Marginalize(Strict):
     def _sigma_t(cls, v):
         if v == "from-clouds":
             return v
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
-                math.isfinite(v) and v > 0):
+        if not _in_range(v, 0, math.inf, lo_open=True):
             raise ValueError("must be 'from-clouds' or a positive number (albedo units)")
         return float(v)
     length_deg: Float = Field(10.0, gt=0, le=180)
@@ -514,8 +526,7 @@ class Marginalize(Strict):
     def _persistence(cls, v):
         if v is None or v == "from-clouds":
             return v
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
-                math.isfinite(v) and v > 0):
+        if not _in_range(v, 0, math.inf, lo_open=True):
             raise ValueError("must be null, 'from-clouds' or a positive number of days")
         return float(v)
 
@@ -524,8 +535,7 @@ def _auto_or_positive(v):
     """A prior strength: ``auto`` (chosen from the data) or a positive number."""
     if v == "auto":
         return v
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not (
-            math.isfinite(v) and v > 0):
+    if not _in_range(v, 0, math.inf, lo_open=True):
         raise ValueError("must be 'auto' or a positive number")
     return float(v)
 
@@ -561,22 +571,6 @@ class Observations(Strict):
     simulate: bool = False
 
 
-def _power_of_two(v):
-    if v & (v - 1):
-        raise ValueError("must be a power of two (1, 2, 4, 8, ...)")
-    return v
-
-
-def _faces(v):
-    if v not in (1, 2, 6):
-        raise ValueError("must be one of 1, 2, 6")
-    return v
-
-
-#: A HEALPix nside or supersampling factor: 1, 2, 4, ... up to ``le``.
-Pow2 = Annotated[Int, AfterValidator(_power_of_two)]
-
-
 class SculptureGrid(Strict):
     """The lighting directions (the unknown x) of the sculpture experiment."""
 
@@ -602,8 +596,6 @@ class SculptureCoded(Strict):
     faces: Annotated[Int, AfterValidator(_faces)] = 6
     supersample: Pow2 = Field(8, ge=1, le=64)
 
-    _fin = field_validator("mask_height")(_finite)
-
 
 class SculptureComplex(Strict):
     n_balls: Int = Field(24, ge=0, le=10_000)
@@ -615,7 +607,7 @@ class SculptureComplex(Strict):
     @field_validator("radius_range")
     @classmethod
     def _range(cls, v):
-        if not (len(v) == 2 and math.isfinite(v[1]) and 0 < v[0] <= v[1]):
+        if not (len(v) == 2 and 0 < v[0] <= v[1]):
             raise ValueError("must be [smallest, largest] ball radius, "
                              "0 < smallest <= largest")
         return v
@@ -629,8 +621,6 @@ class SculptureTruth(Strict):
     sun_radius_deg: Float = Field(8.0, gt=0, le=180)
     sun_radiance: Float = Field(3.0, ge=0)
 
-    _fin = field_validator("sun_radiance")(_finite)
-
 
 class Sculpture(Strict):
     """The ``sculpture`` section (``moonshine.sculpture_analysis``); every field optional.
@@ -641,8 +631,8 @@ class Sculpture(Strict):
 
     grid: SculptureGrid = Field(default_factory=SculptureGrid)
     albedo: Float = Field(0.5, gt=0, le=1)
-    scenes: list[Literal[SCENES]] = Field(default_factory=lambda: list(SCENES),
-                                          min_length=1)
+    scenes: list[Literal[SCULPTURE_SCENES]] = Field(
+        default_factory=lambda: list(SCULPTURE_SCENES), min_length=1)
     scene_seed: Int = Field(0, ge=0)
     sphere: SculptureSphere = Field(default_factory=SculptureSphere)
     pinhole: SculpturePinhole = Field(default_factory=SculpturePinhole)
@@ -810,9 +800,12 @@ def _describe(err):
         return "is required"
     if kind in _BOUNDS:
         bound = next(iter(v for k, v in ctx.items() if k in ("le", "ge", "lt", "gt")), "")
-        return f"must be {_BOUNDS[kind]} {bound}"
+        return f"must be {_BOUNDS[kind]} {bound:g}" if isinstance(bound, (int, float)) \
+            else f"must be {_BOUNDS[kind]} {bound}"
     if kind in ("int_parsing", "int_type", "int_from_float"):
         return "must be a whole number"
+    if kind == "int_parsing_size":
+        return "is too large for a whole number"
     if kind in ("float_parsing", "float_type"):
         return "must be a number"
     if kind in ("bool_parsing", "bool_type"):
@@ -831,15 +824,23 @@ def _describe(err):
     return msg[0].lower() + msg[1:]
 
 
+_SHORT = reprlib.Repr()  # a 400-digit number is shown as 1000000000...0000000000
+_SHORT.maxstring, _SHORT.maxother = 120, 120
+
+
 def format_error(exc, path):
     """A one-line message for the first error of a pydantic ``ValidationError``."""
     errs = exc.errors()
     err = errs[0]
+    where = err["loc"]
+    if err["type"] == "invalid_key" or "[key]" in where:  # YAML keys like 1 or `on` (true)
+        where = where[:where.index("[key]") - 1] if "[key]" in where else where[:-1]
+        err = {**err, "loc": where, "type": "extra_forbidden"}
     loc = _loc(err) or "(top level)"
     desc = _describe(err)
     if "input" in err and err["type"] != "missing" and not isinstance(err["input"], dict):
         value = err["input"]
-        shown = value.isoformat() if isinstance(value, date) else repr(value)
+        shown = value.isoformat() if isinstance(value, date) else _SHORT.repr(value)
         text = f"{loc}: {shown} {desc}"
     else:
         text = f"{loc}: {desc}"

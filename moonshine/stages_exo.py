@@ -185,13 +185,7 @@ def exo_observability_stage(ctx, out):
 @_exoplanet_stage("transfer", sections=("grid", "target", "scene.brdf"))
 def exo_transfer_stage(ctx, out):
     base = STAGES[(KIND, "transfer")].base
-    base.run(ctx, out)
-    lum = ctx.exp.target.orbit.star_luminosity_lsun
-    if lum != 1.0:
-        A = out["A"]
-        for lo in range(0, A.shape[0], S.ROW_CHUNK):
-            A[lo:lo + S.ROW_CHUNK] = A[lo:lo + S.ROW_CHUNK] * lum
-        out["coverage"][...] = out["coverage"][:] * lum
+    base.run(ctx, out)  # scaled by the star's luminosity there
     eph = ctx.inputs["ephemeris"]
     out["row_jd_tt"] = eph["jd_tt"][:][out["time_index"][:]]
     out.attrs["unit"] = "W m^-2 per unit albedo (disk-integrated irradiance at the observer)"

@@ -1,8 +1,8 @@
 """Stages of the ``planet`` kind (paper Sec. 4.2, Mars): sampling, photometry files, runs.
 
 They override the generic stages of :mod:`moonshine.stages` for experiments of kind
-``planet`` and reuse its helpers (the disk-integrated transfer, the noise rule, the
-solver, the scores, the atomic publishing of results).
+``planet`` and reuse its helpers (the noise rule, the solver, the scores, the atomic
+publishing of results).
 
 * ``ephemeris``: as the generic stage, or, with ``observations.file``, at the instants of
   a photometry file (:mod:`moonshine.photometry`), each seen from its row's observatory
@@ -277,7 +277,8 @@ def planet_transfer_stage(ctx, out):
     brdf = exp.scene.brdf
     factor = photometry.phase_correction(alpha, exp.target.phase_correction, brdf.model,
                                          brdf.params)
-    s_bf, o_bf, coverage = _write_rows(ctx, out, eph, idx, grid, factor)
+    star = exp.target.orbit.star_luminosity_lsun if exp.target.orbit else 1.0  # L_sun
+    s_bf, o_bf, coverage = _write_rows(ctx, out, eph, idx, grid, star * factor)
     out["sub_observer_lon_deg"], out["sub_observer_lat_deg"] = _lon_lat_deg(o_bf)
     out["sub_solar_lon_deg"], out["sub_solar_lat_deg"] = _lon_lat_deg(s_bf)
     out["phase_angle_deg"] = alpha

@@ -63,27 +63,11 @@ BAD = [
     # A name of only dots would make results/<name> the results folder or its parent.
     ("name ..", lambda d: d.update(name=".."), "name: '..' must not be only dots"),
     ("name .", lambda d: d.update(name="."), "name: '.' must not be only dots"),
-    # Sculpture settings that used to pass validate and fail in the run.
+    # Sculpture settings that used to pass validate and fail in the run (through the CLI).
     ("sculpture unknown prior", lambda d: d.update(kind="sculpture", sculpture={
         "priors": ["laplace"]}), "sculpture.priors[0]: 'laplace' must be 'gaussian' or 'sparse'"),
-    ("sculpture no prior", lambda d: d.update(kind="sculpture", sculpture={"priors": []}),
-     "sculpture.priors"),
     ("sculpture nside 3", lambda d: d.update(kind="sculpture", sculpture={
         "grid": {"nside": 3}}), "sculpture.grid.nside: 3 must be a power of two"),
-    ("sculpture camera nside 6", lambda d: d.update(kind="sculpture", sculpture={
-        "sphere": {"camera_nside": 6}}), "sculpture.sphere.camera_nside"),
-    ("sculpture supersample 3", lambda d: d.update(kind="sculpture", sculpture={
-        "coded": {"supersample": 3}}), "sculpture.coded.supersample"),
-    ("sculpture faces 3", lambda d: d.update(kind="sculpture", sculpture={
-        "coded": {"faces": 3}}), "sculpture.coded.faces: 3 must be one of 1, 2, 6"),
-    ("sculpture no scenes", lambda d: d.update(kind="sculpture", sculpture={"scenes": []}),
-     "sculpture.scenes"),
-    ("sculpture radius range reversed", lambda d: d.update(kind="sculpture", sculpture={
-        "complex": {"radius_range": [0.6, 0.2]}}), "sculpture.complex.radius_range"),
-    ("sculpture latlon grid", lambda d: d.update(kind="sculpture", sculpture={
-        "grid": {"kind": "latlon"}}), "sculpture.grid.kind"),
-    ("sculpture strength", lambda d: d.update(kind="sculpture", sculpture={"strength": "big"}),
-     "sculpture.strength"),
     # Input files are looked for before the run, relative to the config file's folder.
     ("missing truth file", lambda d: d.update(scene={"truth": {"file": "nothere.png"}}),
      "scene.truth.file: 'nothere.png' does not exist"),
@@ -308,11 +292,44 @@ def test_sculpture_section_refuses_unknown_fields():
     ({"exponent": 3}, "sculpture.exponent"),
     ({"scene_seed": -1}, "sculpture.scene_seed"),
     ({"coded": 5}, "sculpture.coded: 5 must be a mapping"),
+    ({"sphere": {"camera_nside": 6}}, "sculpture.sphere.camera_nside: 6 must be a power of two"),
+    ({"coded": {"supersample": 3}}, "sculpture.coded.supersample"),
+    ({"strength": "big"}, "sculpture.strength: 'big' must be 'auto' or a positive number"),
+    ({"coded": {"open_fraction": float("nan")}},
+     "sculpture.coded.open_fraction: nan must be a finite number"),
+    ({"grid": {"nside": float("inf")}}, "sculpture.grid.nside: inf must be a finite whole number"),
+    ({"albedo": 0}, "sculpture.albedo: 0 must be > 0"),
+    ({"scene_seed": 1e30}, "sculpture.scene_seed: 1e+30 is too large for a whole number"),
+    # A number too large for a float is refused, not an OverflowError, and shown short.
+    ({"strength": 10**400}, "sculpture.strength: 1000000"),
+    # YAML reads the keys 1 and `on` as an int and true.
+    ({1: 2}, "sculpture: 1 is not a known key"),
+    ({True: 2}, "sculpture: True is not a known key"),
 ])
 def test_sculpture_section_refuses_values_the_run_cannot_use(section, message):
     """Caught on load (so by `moonshine validate`), not by a crash inside the run."""
     text = _sculpture_error(section)
     assert message in text and "\n" not in text
+    assert len(text) < 200
+
+
+@pytest.mark.parametrize("edit, message", [
+    ({"reconstruction": {"strength": 10**400}}, "reconstruction.strength: 1000"),
+    ({"noise": {"psnr_db": 10**400}}, "noise.psnr_db: 1000"),
+    ({"noise": {"psnr_db": [60, 10**400]}}, "noise.psnr_db: [60, 1000"),
+    ({"scene": {"clouds": {}}, "reconstruction": {"marginalize": {"sigma_t": 10**400}}},
+     "reconstruction.marginalize.sigma_t: 1000"),
+    ({"scene": {"brdf": {"model": "hapke", "params": {1: 0.5}}}},
+     "scene.brdf.params: 1 is not a known key"),
+    ({"grid": {"kind": "healpix", "nside": 3}}, "grid.nside: 3 must be a power of two"),
+    ({"observer": {"lat_deg": float("nan"), "lon_deg": 3.0}},
+     "observer.lat_deg: nan must be a finite number"),
+])
+def test_odd_numbers_and_keys_get_one_short_line(edit, message):
+    with pytest.raises(config.ValidationError) as err:
+        config.Experiment.model_validate({**GOOD, **edit})
+    text = config.format_error(err.value, "x.yaml")
+    assert message in text and "\n" not in text and len(text) < 200, text
 
 
 def test_sculpture_section_stores_whole_numbers_as_ints():

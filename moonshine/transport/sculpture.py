@@ -38,8 +38,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from moonshine.grids import HealpixGrid, LatLonGrid, coarsen
+from moonshine.transport import SCULPTURE_SCENES
 
-SCENES = ("sphere", "pinhole", "coded", "complex")
+SCENES = SCULPTURE_SCENES
 
 
 @dataclass(frozen=True)
