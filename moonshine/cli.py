@@ -146,25 +146,44 @@ def _result_summary(path):
     import json
     from pathlib import Path
 
+    def num(v, fmt):  # a score is null where it is undefined (e.g. a constant map)
+        return "undefined" if v is None else format(v, fmt)
+
     m = json.loads(Path(path).read_text())
     head = f"{Path(path).parent}: "
     if "psnr_db" in m and "pearson_r" in m:
-        head += f"PSNR {m['psnr_db']:.2f} dB, r = {m['pearson_r']:.3f}"
+        head += f"PSNR {num(m['psnr_db'], '.2f')} dB, r = {num(m['pearson_r'], '.3f')}"
         if "n_pixels_seen" in m:
             head += (f" over the {m['n_pixels_scored']} pixels scored ({m['n_pixels_seen']} "
                      f"of {m['n_pixels']} seen)" if "n_pixels_scored" in m else
                      f" over the pixels seen ({m['n_pixels_seen']} of {m['n_pixels']})")
         if "uniform_fit" in m:
-            head += f" (a uniform map fitted to the data: {m['uniform_fit']['psnr_db']:.2f} dB)"
+            head += (" (a uniform map fitted to the data: "
+                     f"{num(m['uniform_fit']['psnr_db'], '.2f')} dB)")
     runs = len(m.get("runs", []))
     return head + (f"; {runs} runs in metrics.json" if runs else "") + "; figures in " + \
         str(Path(path).parent / "figures")
 
 
+def _cache_dir(ctx, param, value):
+    """``--cache-dir``: a folder (made if absent), not a file and not empty text."""
+    from pathlib import Path
+
+    if not str(value).strip():
+        _fail("--cache-dir: '' must name a folder, e.g. .cache/moonshine")
+    if Path(value).exists() and not Path(value).is_dir():
+        _fail(f"--cache-dir: {value!r} is a file, not a folder")
+    return value
+
+
+def _cache_option():
+    return click.option("--cache-dir", default=".cache/moonshine", show_default=True,
+                        callback=_cache_dir, help="Where stage files are kept.")
+
+
 _common = [
     click.argument("config", type=click.Path()),  # config.load checks it, in one line
-    click.option("--cache-dir", default=".cache/moonshine", show_default=True,
-                 help="Where stage files are kept."),
+    _cache_option(),
     click.option("--force", is_flag=True, help="Recompute the stages even if cached."),
     click.option("--until", default=None, metavar="STAGE", help="Stop after this stage."),
     click.option("--quiet", "-q", is_flag=True, help="No progress bars or summary."),
@@ -181,7 +200,18 @@ def _with_common(fn):
     return fn
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+class _Group(click.Group):
+    """Ctrl-C or SIGTERM anywhere in a command (loading the config too) exits 130."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except KeyboardInterrupt:
+            click.echo("interrupted", err=True)
+            sys.exit(130)
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="moonshine")
 def main():
     """moonshine: diffuse reflectance imaging with the Moon, planets and sculptures."""
@@ -235,7 +265,7 @@ def run_cmd(config, cache_dir, force, until, quiet, verbose, scheduler):
 
 @main.command()
 @click.argument("config", type=click.Path())
-@click.option("--cache-dir", default=".cache/moonshine", show_default=True)
+@_cache_option()
 def stages(config, cache_dir):
     """Show the stage graph with the cache status and file of each stage."""
     from .cache import Cache
@@ -254,8 +284,7 @@ def stages(config, cache_dir):
 @click.option("--budget", "-k", type=int, default=None, metavar="K",
               help="How many times (or nights) to choose [default: plan.budget].")
 @click.option("--nights", is_flag=True, default=None, help="Choose whole nights, not times.")
-@click.option("--cache-dir", default=".cache/moonshine", show_default=True,
-              help="Where stage files are kept.")
+@_cache_option()
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars or summary.")
 def plan_cmd(config, budget, nights, cache_dir, quiet):
     """Choose the K times (or nights) that most reduce the map's posterior uncertainty."""

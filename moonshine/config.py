@@ -281,9 +281,30 @@ class Grid(Strict):
         return make_grid(self.kind, n_lon=self.n_lon, n_lat=self.n_lat, nside=self.nside)
 
 
+#: The parameters of each BRDF of :mod:`moonshine.brdf` and their ranges: Minnaert's
+#: ``k`` (1 is Lambert); Hapke's single-scattering albedo ``w``, opposition surge
+#: amplitude ``b0`` and width ``h``, the Henyey-Greenstein asymmetry ``xi`` and the
+#: mean slope ``theta_bar_deg`` (Hapke 1984, 2012).
+BRDF_PARAMS = {"lambert": {}, "minnaert": {"k": (0.01, 2.0)},
+               "hapke": {"w": (0.0, 1.0), "b0": (0.0, 10.0), "h": (1e-6, 1.0),
+                         "xi": (-1.0, 1.0), "theta_bar_deg": (0.0, 60.0)}}
+
+
 class Brdf(Strict):
     model: Literal["lambert", "minnaert", "hapke"] = "lambert"
     params: dict[str, Float] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _params(self):
+        allowed = BRDF_PARAMS[self.model]
+        for name, v in self.params.items():
+            if name not in allowed:
+                raise ValueError(f"params: {name!r} is not a parameter of {self.model} (it "
+                                 f"takes {', '.join(allowed) or 'none'})")
+            lo, hi = allowed[name]
+            if not lo <= v <= hi:
+                raise ValueError(f"params.{name}: {v!r} must be from {lo:g} to {hi:g}")
+        return self
 
 
 class LunarPoint(Strict):
@@ -596,6 +617,16 @@ class SculptureCoded(Strict):
     faces: Annotated[Int, AfterValidator(_faces)] = 6
     supersample: Pow2 = Field(8, ge=1, le=64)
 
+    @model_validator(mode="after")
+    def _mask_size(self):
+        side = self.receivers_per_side + 2 * self.mask_height * math.tan(
+            math.radians(self.max_zenith_deg))  # as moonshine.transport.sculpture.coded_scene
+        if side > 4096:
+            raise ValueError(f"the coded mask would be {side:.3g} cells on a side "
+                             "(receivers_per_side + 2 mask_height tan(max_zenith_deg)), "
+                             "at most 4096")
+        return self
+
 
 class SculptureComplex(Strict):
     n_balls: Int = Field(24, ge=0, le=10_000)
@@ -728,6 +759,14 @@ class Experiment(Strict):
         elif t.body == "earth":
             raise ValueError("target.body earth is an exoplanet twin: give target.orbit "
                              "and target.spin")
+        if self.kind in ("earthshine", "rim") and (
+                self.target.brdf.model != "hapke" or self.scene.brdf.model != "lambert"):
+            raise ValueError(f"{self.kind}: the Moon is modelled by target.brdf.model: hapke "
+                             "and the Earth by scene.brdf.model: lambert (the kernel's; "
+                             f"given {self.target.brdf.model} and {self.scene.brdf.model})")
+        if self.kind == "earthshine" and isinstance(self.target.sample_points, RimSampling):
+            raise ValueError("target.sample_points {lines, points, resolution_arcsec} is for "
+                             "kind: rim; earthshine takes bbso10 or a list of {lat_deg, lon_deg}")
         if self.kind == "rim" and not isinstance(self.target.sample_points, RimSampling):
             raise ValueError("a rim experiment needs target.sample_points: "
                              "{lines, points, resolution_arcsec}")
@@ -863,6 +902,9 @@ def load(path):
         mark = getattr(e, "problem_mark", None)
         where = f" line {mark.line + 1}" if mark else ""
         raise ConfigError(f"{path}:{where}: not valid YAML ({getattr(e, 'problem', e)})") from None
+    except (ValueError, RecursionError) as e:  # e.g. 2010-02-30, `!!int abc`, deep nesting
+        what = "nested too deeply" if isinstance(e, RecursionError) else str(e)
+        raise ConfigError(f"{path}: a value YAML cannot read: {what}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: must be a YAML mapping of sections (name, kind, ...)")
     try:

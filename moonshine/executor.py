@@ -149,10 +149,15 @@ class SchedulerError(ValueError):
         self.spec, self.reason = spec, reason
 
 
+#: Most workers of a local executor: more than a few per core only thrash (and a huge
+#: N would start that many processes).
+MAX_LOCAL_WORKERS = max(8, 4 * (os.cpu_count() or 1))
+
+
 def _count(spec, text):
-    if not re.fullmatch(r"\+?\d+", text.strip()) or int(text) < 1:
-        raise SchedulerError(spec, f"N must be a whole number >= 1, got {text!r} "
-                                   f"(allowed: {SPEC_FORMS})")
+    if not re.fullmatch(r"\+?\d+", text.strip()) or not 1 <= int(text) <= MAX_LOCAL_WORKERS:
+        raise SchedulerError(spec, f"N must be a whole number from 1 to {MAX_LOCAL_WORKERS} "
+                                   f"(4 per core here), got {text!r} (allowed: {SPEC_FORMS})")
     return int(text)
 
 

@@ -98,12 +98,6 @@ def _earthshine_transfer(ctx, out, eph, idx, grid):
     from .transport import earthshine
 
     exp = ctx.exp
-    if exp.target.brdf.model != "hapke":
-        raise ValueError(f"target.brdf.model: {exp.target.brdf.model!r}: the earthshine kernel "
-                         "uses the lunar Hapke model (model: hapke)")
-    if exp.scene.brdf.model != "lambert":  # the kernel's Earth is Lambertian (paper Sec. 4.1)
-        raise ValueError(f"scene.brdf.model: {exp.scene.brdf.model!r}: the earthshine kernel "
-                         "models the Earth as Lambertian (model: lambert)")
     lat, lon = earthshine.lunar_points(
         exp.target.sample_points if exp.target.sample_points == "bbso10"
         else [(p.lat_deg, p.lon_deg) for p in exp.target.sample_points])
@@ -925,17 +919,32 @@ def provenance(exp):
             "inputs_sha256": inputs}
 
 
+#: What a results folder holds at its top level (every kind, and ``moonshine plan``).
+RESULT_ENTRIES = frozenset({
+    "metrics.json", "reconstruction.h5", "figures", "runs.csv", "runs.md", "plan.h5",
+    "plan.md", "schedule.csv", "x_hat.fits", "x_std.fits", "x_true.fits"})
+
+
 def check_replaceable(folder):
-    """Refuse to replace ``folder`` unless it is absent, empty or a results folder (one
-    with ``metrics.json``): publishing swaps the whole folder, and must never delete a
-    user's files."""
+    """Refuse to replace ``folder`` unless it is absent, empty or a results folder (its
+    ``metrics.json`` and nothing but :data:`RESULT_ENTRIES`): publishing swaps the whole
+    folder, and must never delete a user's files."""
     from pathlib import Path
 
     folder = Path(folder)
-    if folder.exists() and not (folder / "metrics.json").is_file() and (
-            not folder.is_dir() or any(folder.iterdir())):
+    if not folder.exists():
+        return
+    if not folder.is_dir():
+        raise ValueError(f"output.dir: {folder} is a file; give a new or empty folder")
+    names = {p.name for p in folder.iterdir()}
+    if names and "metrics.json" not in names:
         raise ValueError(f"output.dir: {folder} exists and is not a moonshine results folder "
                          "(no metrics.json); give a new or empty folder")
+    foreign = sorted(names - RESULT_ENTRIES)
+    if foreign:
+        shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
+        raise ValueError(f"output.dir: {folder} holds files a result does not ({shown}), "
+                         "which publishing would delete; move them or give another folder")
 
 
 def publish(final, build):

@@ -42,9 +42,6 @@ def rim_transfer_stage(ctx, out):
     from .transport import rim
 
     exp = ctx.exp
-    if exp.target.brdf.model != "hapke" or exp.scene.brdf.model != "lambert":
-        raise ValueError("a rim experiment uses target.brdf.model: hapke (the Moon) and "
-                         "scene.brdf.model: lambert (the Earth)")
     eph, obs = ctx.inputs["ephemeris"], ctx.inputs["observability"]
     grid = exp.grid.build()
     spec = exp.target.sample_points

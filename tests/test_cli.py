@@ -157,4 +157,25 @@ def test_earthshine_refuses_a_scene_brdf_its_kernel_ignores(tmp_path):
     r = run_cli("simulate", path, "--until", "transfer", "--cache-dir", tmp_path / "c",
                 cwd=tmp_path)
     line = _one_line_error(r)
-    assert "scene.brdf.model: 'minnaert'" in line and "lambert" in line
+    assert "scene.brdf.model: lambert" in line and "minnaert" in line
+    assert not (tmp_path / "c").exists()  # refused on load, before any stage
+
+
+@pytest.mark.parametrize("value, message", [
+    ("", "--cache-dir: '' must name a folder"),
+    ("afile", "--cache-dir: 'afile' is a file, not a folder"),
+])
+@pytest.mark.parametrize("command", ["run", "stages"])
+def test_cache_dir_must_be_a_folder(tmp_path, command, value, message):
+    (tmp_path / "afile").write_text("x")
+    r = run_cli(command, CI, "--cache-dir", value, cwd=tmp_path)
+    assert message in _one_line_error(r)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]  # nothing written
+
+
+def test_an_impossible_date_is_one_line(tmp_path):
+    path = tmp_path / "bad.yaml"
+    path.write_text(CI.read_text().replace("2010-02-20T00:00:00Z", "2010-02-30T00:00:00Z"))
+    assert "2010-02-30" not in CI.read_text() and "2010-02-30" in path.read_text()
+    line = _one_line_error(run_cli("validate", path, cwd=tmp_path))
+    assert "a value YAML cannot read: day is out of range for month" in line

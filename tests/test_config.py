@@ -279,6 +279,7 @@ def test_sculpture_section_refuses_unknown_fields():
     ({"coded": {"max_zenith_deg": 90}}, "sculpture.coded.max_zenith_deg"),
     ({"coded": {"open_fraction": 0}}, "sculpture.coded.open_fraction"),
     ({"coded": {"mask_height": float("inf")}}, "sculpture.coded.mask_height"),
+    ({"coded": {"mask_height": 1e6}}, "sculpture.coded: the coded mask would be 3.46e+06 cells"),
     ({"complex": {"n_balls": -1}}, "sculpture.complex.n_balls"),
     ({"complex": {"radius_range": [0.2]}}, "sculpture.complex.radius_range: [0.2] must be"),
     ({"complex": {"radius_range": [0.6, 0.2]}}, "sculpture.complex.radius_range"),
@@ -324,6 +325,13 @@ def test_sculpture_section_refuses_values_the_run_cannot_use(section, message):
     ({"grid": {"kind": "healpix", "nside": 3}}, "grid.nside: 3 must be a power of two"),
     ({"observer": {"lat_deg": float("nan"), "lon_deg": 3.0}},
      "observer.lat_deg: nan must be a finite number"),
+    # BRDF parameters are checked on load (names and physical ranges), not in the run.
+    ({"target": {"brdf": {"model": "hapke", "params": {"w": 5.0}}}},
+     "target.brdf: params.w: 5.0 must be from 0 to 1"),
+    ({"scene": {"brdf": {"model": "lambert", "params": {"nonsense": 1.0}}}},
+     "scene.brdf: params: 'nonsense' is not a parameter of lambert (it takes none)"),
+    ({"target": {"brdf": {"model": "lambert"}}}, "target.brdf.model: hapke"),
+    ({"target": {"sample_points": {"lines": 2, "points": 3}}}, "is for kind: rim"),
 ])
 def test_odd_numbers_and_keys_get_one_short_line(edit, message):
     with pytest.raises(config.ValidationError) as err:

@@ -56,10 +56,12 @@ def test_parse_spec():
 
 
 @pytest.mark.parametrize("spec", ["local:0", "local:-2", "local:abc", "local:", "local:2:3",
-                                  "dask:local:0", "dask:local:-1", "dask:local:x"])
+                                  "dask:local:0", "dask:local:-1", "dask:local:x",
+                                  "dask:local:99999", "local:100000"])
 def test_parse_spec_refuses_bad_counts(spec):
-    """N >= 1 (dask:local:0 used to start no worker and wait forever)."""
-    with pytest.raises(SchedulerError, match="N must be a whole number >= 1") as err:
+    """1 <= N (dask:local:0 used to start no worker and wait forever) and N at most a few
+    per core (dask:local:99999 tried to start that many processes)."""
+    with pytest.raises(SchedulerError, match="N must be a whole number from 1 to") as err:
         parse_spec(spec)
     assert err.value.spec == spec and "local:N" in err.value.reason
 

@@ -96,3 +96,18 @@ def test_resolution_of_marginalized_normal_equations_is_that_of_the_whitened_sys
                                      / np.trace((A / eta).T @ (A / eta)))
     assert white["alpha"] == pytest.approx(res["alpha"])
     assert white["dof"] > res["dof"] + 1.0
+
+
+def test_a_results_folder_with_a_users_files_is_not_replaced(tmp_path):
+    from moonshine.stages import check_replaceable, publish
+
+    folder = tmp_path / "results" / "t"
+    (folder / "figures").mkdir(parents=True)
+    (folder / "metrics.json").write_text("{}")
+    check_replaceable(folder)  # an earlier result: replaceable
+    (folder / "notes.txt").write_text("mine")
+    with pytest.raises(ValueError, match=r"output.dir: .* \(notes.txt\), which publishing"):
+        publish(folder, lambda tmp: {"psnr_db": 1.0})
+    assert (folder / "notes.txt").read_text() == "mine"
+    with pytest.raises(ValueError, match="is a file"):
+        check_replaceable(folder / "notes.txt")
