@@ -304,8 +304,10 @@ def plan_cmd(config, budget, nights, cache_dir, quiet):
     if not quiet:
         from .pipeline import plan_dir
 
+        pool = (f"{m['n_candidate_nights']} candidate nights" if m["unit"] == "nights"
+                else f"{m['n_candidates']} candidate times")
         click.echo(f"{m['criterion']}-optimal plan of {m['budget']} {m['unit']} from "
-                   f"{m['n_candidates']} candidates in {m['seconds']['plan']:.1f} s "
+                   f"{pool} in {m['seconds']['plan']:.1f} s "
                    f"-> {plan_dir(exp)}/schedule.csv")
         click.echo(comparison_table(m["runs"]), nl=False)
 

@@ -114,6 +114,17 @@ Int = Annotated[int, BeforeValidator(lambda v: _number(v, "a whole number"))]
 Float = Annotated[float, BeforeValidator(lambda v: _number(v, "a number"))]
 
 
+def _boolean(v):
+    if not isinstance(v, bool):
+        raise ValueError("must be true or false" + (", written without quotes"
+                                                    if isinstance(v, str) else ""))
+    return v
+
+
+#: A yes/no field: YAML true or false (not "true", not 1).
+Bool = Annotated[bool, BeforeValidator(_boolean)]
+
+
 def parse_duration(value):
     """Seconds in a duration like ``30s``, ``3min``, ``1h``, ``1day`` (must be positive)."""
     m = _DURATION.match(str(value).lower()) if isinstance(value, str) else None
@@ -169,6 +180,9 @@ class Observer(Strict):
                              "or lat_deg and lon_deg")
         if self.site is not None and (self.lat_deg is not None or self.lon_deg is not None):
             raise ValueError("give either site or lat_deg/lon_deg, not both")
+        if self.site is not None and "elevation_m" in self.model_fields_set:
+            raise ValueError(f"elevation_m is for lat_deg/lon_deg: the site {self.site} has "
+                             "its own")
         return self
 
     def coordinates(self):
@@ -270,6 +284,10 @@ class Grid(Strict):
     def _sizes(self):
         if self.kind == "latlon" and (self.n_lon is None or self.n_lat is None):
             raise ValueError("a latlon grid needs n_lon and n_lat")
+        if self.kind == "latlon" and self.nside is not None:
+            raise ValueError("nside is for kind: healpix; a latlon grid takes n_lon and n_lat")
+        if self.kind == "healpix" and (self.n_lon is not None or self.n_lat is not None):
+            raise ValueError("n_lon and n_lat are for kind: latlon; a healpix grid takes nside")
         if self.kind == "healpix":
             if self.nside is None:
                 raise ValueError("a healpix grid needs nside")
@@ -394,7 +412,7 @@ class Spin(Strict):
     azimuth_deg: Float = Field(0.0, ge=0, le=360)
     prime_meridian_deg: Float = Field(0.0, ge=-360, le=360)
     epoch: Any = None
-    known: bool = True
+    known: Bool = True
     search: SpinSearch = Field(default_factory=SpinSearch)
 
     @field_validator("epoch")
@@ -516,6 +534,7 @@ class Noise(Strict):
             raise ValueError("needs at least one PSNR value")
         for x in values:
             if not _in_range(x, 0, 200, lo_open=True):
+                _number(x, "a number of dB in (0, 200], or a list of them")  # text, bools
                 raise ValueError("must be a number of dB in (0, 200], or a list of them")
         return [float(x) for x in v] if isinstance(v, list) else float(v)
 
@@ -588,8 +607,8 @@ class Observations(Strict):
     """
 
     file: str
-    strict: bool = False
-    simulate: bool = False
+    strict: Bool = False
+    simulate: Bool = False
 
 
 class SculptureGrid(Strict):
@@ -686,22 +705,22 @@ class Plan(Strict):
     D: its log determinant) and the random draws it is compared with."""
 
     budget: Int | None = Field(None, ge=1, le=1_000_000)
-    nights: bool = False
+    nights: Bool = False
     criterion: Literal["A", "D"] = "A"
     random_draws: Int = Field(5, ge=1, le=100)
     seed: Int = Field(0, ge=0)
 
 
 class Output(Strict):
-    figures: bool = True
-    fits: bool = False
+    figures: Bool = True
+    fits: Bool = False
     dir: str | None = None  # relative to the working directory, as results/<name>
 
     @field_validator("dir")
     @classmethod
     def _dir(cls, v):
         if v is not None and Path(v).name in ("", ".", ".."):
-            raise ValueError(f"{v!r} must end in a folder name of its own (publishing "
+            raise ValueError("must end in a folder name of its own (publishing "
                              "replaces the whole folder), e.g. results/my-run")
         return v
 
@@ -759,6 +778,13 @@ class Experiment(Strict):
         elif t.body == "earth":
             raise ValueError("target.body earth is an exoplanet twin: give target.orbit "
                              "and target.spin")
+        if self.sculpture is not None and self.kind != "sculpture":
+            raise ValueError("the sculpture section is for kind: sculpture")
+        if self.kind in ("earthshine", "rim") and self.target.body != "moon":
+            raise ValueError(f"target.body {self.target.body}: the {self.kind} kind observes "
+                             "the Moon (target.body: moon); a planet is kind: planet")
+        if self.kind != "planet" and self.target.phase_correction is not None:
+            raise ValueError("target.phase_correction (a Mars phase law) is for kind: planet")
         if self.kind in ("earthshine", "rim") and (
                 self.target.brdf.model != "hapke" or self.scene.brdf.model != "lambert"):
             raise ValueError(f"{self.kind}: the Moon is modelled by target.brdf.model: hapke "

@@ -209,7 +209,9 @@ def _check_row(rec, bands):
         return None, f"uncertainty {unc:g} must be > 0"
     has_value = mag is not None or flux is not None
     if has_value and unc is None:
-        return None, "uncertainty is required for a measured value"
+        shown = rec.get("uncertainty", "").strip()
+        return None, "uncertainty is required for a measured value" + (
+            f" ({shown!r} reads as missing)" if shown else "")
     if mag is not None:
         f = float(magnitude_to_flux(mag, band))
         return (when, site, band, f, MAG_TO_REL * f * unc, MAG_TO_REL * unc), None
@@ -232,7 +234,7 @@ def read_photometry(path, bands, strict=False, span=None):
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")  # a spreadsheet's byte-order mark too
     except FileNotFoundError:
         raise PhotometryError(f"{path}: no such photometry file") from None
     except (OSError, UnicodeDecodeError) as e:

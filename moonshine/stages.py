@@ -282,8 +282,19 @@ def solve(ne, grid, rec, tick=None):
     Gaussian prior: exact posterior mean and std.  Sparse prior: the MAP by IRLS,
     warm-started from the Gaussian posterior; its ``x_std`` is that Gaussian
     posterior's (the sparse posterior has no closed form).  ``tick(n)`` counts
-    :func:`solve_steps` steps.
+    :func:`solve_steps` steps.  A fixed strength too small for the data to pin every
+    pixel is a ``ValueError`` naming ``reconstruction.strength``.
     """
+    try:
+        return _solve(ne, grid, rec, tick)
+    except np.linalg.LinAlgError as e:
+        if rec.strength == "auto":
+            raise
+        raise ValueError(f"reconstruction.strength: {rec.strength:g} leaves the posterior "
+                         f"precision singular ({e}); use auto or a larger strength") from None
+
+
+def _solve(ne, grid, rec, tick):
     from .inference import operators as op
     from .inference.priors import gaussian_precision
     from .inference.sparse import sparse_map
@@ -929,9 +940,17 @@ def check_replaceable(folder):
     """Refuse to replace ``folder`` unless it is absent, empty or a results folder (its
     ``metrics.json`` and nothing but :data:`RESULT_ENTRIES`): publishing swaps the whole
     folder, and must never delete a user's files."""
+    import os
     from pathlib import Path
 
     folder = Path(folder)
+    base = folder.parent
+    while not base.exists() and base != base.parent:
+        base = base.parent
+    if not base.is_dir():
+        raise ValueError(f"output.dir: cannot make {folder}: {base} is a file")
+    if not folder.exists() and not os.access(base, os.W_OK | os.X_OK):
+        raise ValueError(f"output.dir: cannot make {folder}: {base} is not writable")
     if not folder.exists():
         return
     if not folder.is_dir():
@@ -960,8 +979,11 @@ def publish(final, build):
 
     final = Path(final)
     check_replaceable(final)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = new_temporary(final.parent, f".{final.name}.", folder_too=True)
+    try:
+        final.parent.mkdir(parents=True, exist_ok=True)
+        tmp = new_temporary(final.parent, f".{final.name}.", folder_too=True)
+    except OSError as e:  # e.g. a read-only or virtual file system
+        raise ValueError(f"output.dir: cannot write {final}: {e.strerror or e}") from None
     try:
         (tmp / "figures").mkdir()
         metrics = build(tmp)

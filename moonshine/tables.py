@@ -51,6 +51,8 @@ def _get(m, dotted):
 def _fmt(v):
     if isinstance(v, float):
         return f"{v:.3f}" if abs(v) < 10 else f"{v:.2f}"
+    if isinstance(v, dict):  # per part, e.g. the sculpture's observations per scene
+        return ", ".join(f"{k} {_fmt(x)}" for k, x in v.items())
     return "" if v is None else str(v)
 
 
@@ -67,8 +69,9 @@ def results_table(results_dirs):
         m = read_metrics(d)
         if all(_get(m, k) is None for _, k in COLUMNS[1:]):
             hint = "; its runs: moonshine table --runs" if "runs" in m else ""
-            raise TableError(f"{Path(d) / 'metrics.json'}: none of the table's fields ("
-                             + ", ".join(k for _, k in COLUMNS[1:]) + f"){hint}")
+            raise TableError(f"{Path(d) / 'metrics.json'}: has none of the table's fields ("
+                             + ", ".join(k.replace(" ", ", ") for _, k in COLUMNS[1:])
+                             + f"){hint}")
         cells = [Path(d).name] + [_fmt(_get(m, k)) for _, k in COLUMNS[1:]]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

@@ -246,7 +246,9 @@ def test_validate_accepts_good_file(tmp_path):
 
 
 def test_kind_defaults_for_observability():
-    exp = config.Experiment.model_validate({**GOOD, "target": {"body": "mars"}})
+    exp = config.Experiment.model_validate({
+        **GOOD, "kind": "planet", "target": {"body": "mars"},
+        "scene": {"body": "mars", "brdf": {"model": "minnaert"}, "truth": {"uniform": 0.25}}})
     lim = exp.resolved_observability()
     assert (lim.min_target_altitude_deg, lim.max_sun_altitude_deg) == (20.0, -12.0)
     assert lim.max_illuminated_fraction is None
@@ -332,6 +334,19 @@ def test_sculpture_section_refuses_values_the_run_cannot_use(section, message):
      "scene.brdf: params: 'nonsense' is not a parameter of lambert (it takes none)"),
     ({"target": {"brdf": {"model": "lambert"}}}, "target.brdf.model: hapke"),
     ({"target": {"sample_points": {"lines": 2, "points": 3}}}, "is for kind: rim"),
+    # Settings the kind would ignore are refused, not silently dropped.
+    ({"target": {"body": "mars"}}, "target.body mars: the earthshine kind observes the Moon"),
+    ({"target": {"phase_correction": "mallama-hilton-2018"}}, "is for kind: planet"),
+    ({"sculpture": {"albedo": 0.3}}, "the sculpture section is for kind: sculpture"),
+    ({"grid": {"kind": "latlon", "n_lon": 12, "n_lat": 6, "nside": 4}},
+     "grid: nside is for kind: healpix"),
+    ({"observer": {"site": "boston", "elevation_m": 100}},
+     "observer: elevation_m is for lat_deg/lon_deg"),
+    ({"output": {"fits": "n"}}, "output.fits: 'n' must be true or false, written without quotes"),
+    ({"output": {"figures": 1}}, "output.figures: 1 must be true or false"),
+    ({"output": {"dir": ""}}, "output.dir: '' must end in a folder name"),
+    ({"noise": {"psnr_db": "60"}}, "noise.psnr_db: '60' must be a number of dB in (0, 200], "
+                                   "or a list of them, written without quotes"),
 ])
 def test_odd_numbers_and_keys_get_one_short_line(edit, message):
     with pytest.raises(config.ValidationError) as err:

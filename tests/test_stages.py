@@ -111,3 +111,17 @@ def test_a_results_folder_with_a_users_files_is_not_replaced(tmp_path):
     assert (folder / "notes.txt").read_text() == "mine"
     with pytest.raises(ValueError, match="is a file"):
         check_replaceable(folder / "notes.txt")
+    with pytest.raises(ValueError, match=r"cannot make .*sub: .*notes.txt is a file"):
+        check_replaceable(folder / "notes.txt" / "sub")
+
+
+def test_a_fixed_strength_too_small_is_a_value_error_naming_the_field():
+    from moonshine.config import Reconstruction
+    from moonshine.inference import accumulate, row_chunks
+    from moonshine.stages import solve
+
+    grid = LatLonGrid(12, 6)
+    A = np.random.default_rng(0).random((3, grid.n_pix))  # 3 rows for 72 pixels
+    ne = accumulate(row_chunks(A), A @ np.full(grid.n_pix, 0.3), 1e-3)
+    with pytest.raises(ValueError, match=r"reconstruction.strength: 1e-30 leaves the "):
+        solve(ne, grid, Reconstruction(prior="gaussian", strength=1e-30))
