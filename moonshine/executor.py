@@ -183,7 +183,7 @@ def parse_spec(spec):
         return "dask", text.rstrip("/")
     if text.startswith(("ucx://", "inproc://")):
         return "dask", text
-    raise SchedulerError(spec, f"expected {SPEC_FORMS} (N >= 1)")
+    raise SchedulerError(spec, f"expected {SPEC_FORMS} (N from 1 to {MAX_LOCAL_WORKERS})")
 
 
 def _probe(address, timeout):
