@@ -170,9 +170,9 @@ def _cache_dir(ctx, param, value):
     from pathlib import Path
 
     if not str(value).strip():
-        _fail("--cache-dir: '' must name a folder, e.g. .cache/moonshine")
+        _fail("--cache-dir: '' must name a cache directory, e.g. .cache/moonshine")
     if Path(value).exists() and not Path(value).is_dir():
-        _fail(f"--cache-dir: {value!r} is a file, not a folder")
+        _fail(f"--cache-dir: {value!r} is a file, not a cache directory")
     return value
 
 

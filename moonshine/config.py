@@ -760,6 +760,11 @@ class Experiment(Strict):
                 raise ValueError("observer: give a site or a non-empty list of sites")
             if self.kind != "earthshine":
                 raise ValueError("a list of observers is for kind: earthshine")
+            labels = [o.label for o in self.observer]
+            twice = [i for i, name in enumerate(labels) if name in labels[:i]]
+            if twice:
+                raise ValueError(f"observer[{twice[0]}]: {labels[twice[0]]} is listed twice; "
+                                 "give each site once")
         if self.kind != "planet" and (self.observations is not None
                                       or self.target.sampling is not None):
             raise ValueError("observations and target.sampling are for kind: planet")
@@ -968,14 +973,19 @@ def time_offsets(exp):
         return parse_utc(t.at), np.zeros(1)
     if t.times_file is not None:
         f = exp._base_dir / t.times_file
-        stamps = []
-        for i, line in enumerate(f.read_text().splitlines(), 1):
+        stamps, last = [], None
+        for i, line in enumerate(f.read_text(encoding="utf-8-sig").splitlines(), 1):
             line = line.split("#")[0].strip()
             if line and not line.lower().startswith("utc"):
                 try:
                     stamps.append(parse_utc(line.split(",")[0]))
                 except ValueError as e:
                     raise ConfigError(f"{f}:{i}: {line!r} {e}") from None
+                # Nights are cut at gaps between consecutive instants: order matters.
+                if last is not None and stamps[-1] <= stamps[-2]:
+                    raise ConfigError(f"{f}:{i}: {line!r} is not after the time on line "
+                                      f"{last}; list the times in increasing order, once each")
+                last = i
         if not stamps:
             raise ConfigError(f"{f}: no times in the file")
         return stamps[0], np.array([(s - stamps[0]).total_seconds() for s in stamps])

@@ -162,8 +162,8 @@ def test_earthshine_refuses_a_scene_brdf_its_kernel_ignores(tmp_path):
 
 
 @pytest.mark.parametrize("value, message", [
-    ("", "--cache-dir: '' must name a folder"),
-    ("afile", "--cache-dir: 'afile' is a file, not a folder"),
+    ("", "--cache-dir: '' must name a cache directory"),
+    ("afile", "--cache-dir: 'afile' is a file, not a cache directory"),
 ])
 @pytest.mark.parametrize("command", ["run", "stages"])
 def test_cache_dir_must_be_a_folder(tmp_path, command, value, message):

@@ -345,6 +345,8 @@ def test_sculpture_section_refuses_values_the_run_cannot_use(section, message):
     ({"output": {"fits": "n"}}, "output.fits: 'n' must be true or false, written without quotes"),
     ({"output": {"figures": 1}}, "output.figures: 1 must be true or false"),
     ({"output": {"dir": ""}}, "output.dir: '' must end in a folder name"),
+    ({"observer": [{"site": "boston"}, {"site": "boyden"}, {"site": "boston"}]},
+     "observer[2]: boston is listed twice"),
     ({"noise": {"psnr_db": "60"}}, "noise.psnr_db: '60' must be a number of dB in (0, 200], "
                                    "or a list of them, written without quotes"),
 ])
@@ -361,3 +363,18 @@ def test_sculpture_section_stores_whole_numbers_as_ints():
     assert cfg["grid"] == {"kind": "healpix", "nside": 2}
     assert isinstance(cfg["grid"]["nside"], int) and isinstance(cfg["coded"]["faces"], int)
     assert cfg["strength"] == 1e-3
+
+
+def test_times_file_is_read_in_order(tmp_path):
+    cfg = {**GOOD, "time": {"times_file": "times.csv"}}
+    (tmp_path / "exp.yaml").write_text(yaml.safe_dump(cfg))
+    times = tmp_path / "times.csv"
+    times.write_text("\ufeffutc,note\n2010-02-20T01:00:00Z,a  # first\n\n"
+                     "2010-02-20T01:03:00Z\n2010-02-21T02:00:00Z\n", encoding="utf-8")
+    epoch, seconds = config.time_offsets(config.load(tmp_path / "exp.yaml"))
+    assert epoch.isoformat() == "2010-02-20T01:00:00+00:00"
+    assert seconds.tolist() == [0.0, 180.0, 90000.0]
+    times.write_text("utc\n2010-02-20T01:03:00Z\n2010-02-20T01:00:00Z\n")
+    with pytest.raises(config.ConfigError, match=r"times.csv:3: .* not after the time on "
+                                                 r"line 2; list the times in increasing"):
+        config.time_offsets(config.load(tmp_path / "exp.yaml"))
