@@ -188,9 +188,11 @@ def _check_row(rec, bands):
     if site is None:
         return None, (f"unknown observatory {rec['observatory'].strip()!r} "
                       f"(one of {', '.join(OBSERVATORIES)})")
-    band = bands.get(rec["band"].strip().lower())
+    name = rec["band"].strip()
+    band = bands.get(name, bands.get(name.lower()))
     if band is None:
-        return None, f"unknown band {rec['band'].strip()!r} (one of {', '.join(bands.values())})"
+        return None, (f"unknown band {name!r} (one of "
+                      f"{', '.join(dict.fromkeys(bands.values()))})")
     values = {}
     for col in ("magnitude", "flux", "uncertainty"):
         if col in rec:
@@ -227,7 +229,8 @@ def _check_row(rec, bands):
 def read_photometry(path, bands, strict=False, span=None):
     """Read a photometry file (module docstring); return :class:`Photometry`.
 
-    ``bands``: the band names the experiment's body knows (matched case-insensitively);
+    ``bands``: the band names the experiment's body knows (matched exactly, or ignoring
+    case where that is unambiguous);
     ``strict``: raise :class:`PhotometryError` listing the bad rows if there is any;
     ``span``: optional ``(start, stop)`` aware datetimes: rows outside are counted in
     ``outside`` (not bad).  A file without a usable header is always refused.
@@ -239,7 +242,10 @@ def read_photometry(path, bands, strict=False, span=None):
         raise PhotometryError(f"{path}: no such photometry file") from None
     except (OSError, UnicodeDecodeError) as e:
         raise PhotometryError(f"{path}: cannot read: {e}") from None
-    known = {b.lower(): b for b in bands}
+    # Exact names first; case-insensitive only where that is unambiguous (RGB b, Johnson B).
+    lower = [b.lower() for b in bands]
+    known = {b: b for b in bands} | {
+        b.lower(): b for b in bands if lower.count(b.lower()) == 1 and b.lower() not in bands}
     header = None
     rows, problems, outside, seen = [], [], [], {}
     for number, raw in enumerate(text.splitlines(), 1):

@@ -190,3 +190,15 @@ def test_lambert_disk_phase_function():
     a = np.radians([0.0, 20.0, 45.0, 80.0])
     law = (np.sin(a) + (np.pi - a) * np.cos(a)) / np.pi
     assert P.disk_phase_function(np.degrees(a), "lambert") == pytest.approx(law, abs=1e-4)
+
+
+def test_band_names_match_exactly_before_ignoring_case(tmp_path):
+    """RGB ``b`` and Johnson ``B`` in one experiment: each row keeps its own band."""
+    rows = ["utc,observatory,band,flux,uncertainty"] + [
+        f"1963-02-04T21:{m:02d}:00Z,le-houga,{b},1e-10,1e-12"
+        for m, b in enumerate(["b", "B", "v", "V"])]
+    phot = P.read_photometry(write(tmp_path, rows), ["b", "B", "V"])
+    assert list(phot.band) == ["b", "B", "V", "V"]
+    with pytest.raises(P.PhotometryError, match=r"unknown band 'g' \(one of b, B, V\)"):
+        P.read_photometry(write(tmp_path, rows[:1] + [rows[1].replace(",b,", ",g,")]),
+                          ["b", "B", "V"], strict=True)
