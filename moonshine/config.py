@@ -180,7 +180,7 @@ class Observer(Strict):
                              "or lat_deg and lon_deg")
         if self.site is not None and (self.lat_deg is not None or self.lon_deg is not None):
             raise ValueError("give either site or lat_deg/lon_deg, not both")
-        if self.site is not None and "elevation_m" in self.model_fields_set:
+        if self.site is not None and self.elevation_m != 0.0:  # 0: the default, dumped too
             raise ValueError(f"elevation_m is for lat_deg/lon_deg: the site {self.site} has "
                              "its own")
         return self

@@ -1,5 +1,7 @@
 """Experiment files: the shipped configs load; bad input is one line, exit 2, nothing written."""
 
+import json
+
 import pytest
 import yaml
 
@@ -17,6 +19,10 @@ GOOD = {"name": "t", "kind": "earthshine", "observer": {"site": "boston"},
 def test_shipped_configs_load(path):
     exp = config.load(path)
     assert exp.name == path.stem
+    # Stage files store the config as JSON, with every default written out; reports
+    # validate it again.
+    again = config.Experiment.model_validate(json.loads(exp.canonical_json()))
+    assert again.canonical_json() == exp.canonical_json()
 
 
 @pytest.mark.parametrize("text, seconds", [("30s", 30), ("3min", 180), ("1h", 3600),
