@@ -384,3 +384,15 @@ def test_times_file_is_read_in_order(tmp_path):
     with pytest.raises(config.ConfigError, match=r"times.csv:3: .* not after the time on "
                                                  r"line 2; list the times in increasing"):
         config.time_offsets(config.load(tmp_path / "exp.yaml"))
+
+
+def test_brdf_parameter_table_matches_the_models():
+    """The ranges checked on load name exactly the parameters moonshine.brdf takes, and
+    its literature defaults lie inside them."""
+    from moonshine import brdf
+
+    hapke = config.BRDF_PARAMS["hapke"]
+    assert set(hapke) == set(brdf.HAPKE_MOON)
+    assert all(lo <= brdf.HAPKE_MOON[k] <= hi for k, (lo, hi) in hapke.items())
+    lo, hi = config.BRDF_PARAMS["minnaert"]["k"]
+    assert lo <= brdf.MINNAERT_K_MARS <= hi and lo < 1.0 <= hi  # k = 1 is Lambert
