@@ -221,10 +221,18 @@ def main():
     # `timeout`, `kill` and batch schedulers stop with SIGTERM: unwind as for Ctrl-C, so
     # temporary files are removed and completed stages kept.
     if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, _terminated)
+        signal.signal(signal.SIGINT, _interrupted)
+        signal.signal(signal.SIGTERM, _interrupted)
 
 
-def _terminated(signum, frame):
+def _interrupted(signum, frame):
+    """The first Ctrl-C or SIGTERM unwinds (cleaning up); a second one while that runs
+    exits 130 at once (a temporary file left behind never looks complete)."""
+    import os
+    import signal
+
+    signal.signal(signal.SIGINT, lambda *_: os._exit(130))
+    signal.signal(signal.SIGTERM, lambda *_: os._exit(130))
     raise KeyboardInterrupt
 
 
