@@ -869,9 +869,8 @@ def _describe(err):
     if kind == "missing":
         return "is required"
     if kind in _BOUNDS:
-        bound = next(iter(v for k, v in ctx.items() if k in ("le", "ge", "lt", "gt")), "")
-        return f"must be {_BOUNDS[kind]} {bound:g}" if isinstance(bound, (int, float)) \
-            else f"must be {_BOUNDS[kind]} {bound}"
+        bound = next(v for k, v in ctx.items() if k in ("le", "ge", "lt", "gt"))  # numeric
+        return f"must be {_BOUNDS[kind]} {bound:g}"
     if kind in ("int_parsing", "int_type", "int_from_float"):
         return "must be a whole number"
     if kind == "int_parsing_size":

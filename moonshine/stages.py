@@ -949,9 +949,9 @@ def check_replaceable(folder):
         base = base.parent
     if not base.is_dir():
         raise ValueError(f"output.dir: cannot make {folder}: {base} is a file")
-    if not folder.exists() and not os.access(base, os.W_OK | os.X_OK):
-        raise ValueError(f"output.dir: cannot make {folder}: {base} is not writable")
     if not folder.exists():
+        if not os.access(base, os.W_OK | os.X_OK):
+            raise ValueError(f"output.dir: cannot make {folder}: {base} is not writable")
         return
     if not folder.is_dir():
         raise ValueError(f"output.dir: {folder} is a file; give a new or empty folder")
