@@ -102,6 +102,27 @@ def map_metrics(x_hat, x_true, grid, mask=None):
     }
 
 
+def std_calibration(x_hat, x_std, x_true, mask=None):
+    """How well the posterior std ``x_std`` describes the actual error of ``x_hat``.
+
+    ``z = (x_hat - x_true) / x_std`` over the pixels of ``mask`` (all bands) with a
+    positive finite std.  For a calibrated Gaussian posterior (the truth a draw of the
+    prior, the noise as modelled) ``|z| <= 1`` for 68.3% of pixels, ``|z| <= 2`` for
+    95.4%, and the root mean square of ``z`` is 1.  Smaller fractions (rms above 1) mean
+    the std claims too little: a prior's bias, e.g. structure it smooths away, is not in
+    it.  Pixel errors are correlated, so these describe; they are not a test.  Returns
+    ``{"within_1_std", "within_2_std", "rms_z", "n"}`` (None for no such pixel).
+    """
+    a, t = _select(x_hat, x_true, mask)
+    std = _select(x_std, x_true, mask)[0]
+    ok = np.isfinite(std) & (std > 0)
+    if not ok.any():
+        return {"within_1_std": None, "within_2_std": None, "rms_z": None, "n": 0}
+    z = np.abs(a[ok] - t[ok]) / std[ok]
+    return {"within_1_std": float(np.mean(z <= 1)), "within_2_std": float(np.mean(z <= 2)),
+            "rms_z": float(np.sqrt(np.mean(z**2))), "n": int(ok.sum())}
+
+
 def hemisphere_metrics(x_hat, x_true, grid, mask=None):
     """:func:`map_metrics` on the western (-180..0 E) and eastern (0..180 E) hemispheres."""
     base = np.ones(grid.n_pix, bool) if mask is None else np.asarray(mask, bool)

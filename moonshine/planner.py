@@ -281,7 +281,7 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
                          f"{', '.join(CHAINS[exp.kind])}): it chooses observing times; use "
                          "moonshine run")
     cfg = exp.plan or Plan()
-    S.check_replaceable(plan_dir(exp))  # before the work, not after
+    S.check_replaceable(plan_dir(exp), exp.name)  # before the work, not after
     budget = budget if budget is not None else cfg.budget
     if budget is None:
         raise ValueError("give --budget K (or plan: {budget: K} in the config)")
@@ -351,12 +351,12 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
         rows = rows_of(units)
         noise = np.random.default_rng([exp.noise.seed, v]).standard_normal(len(rows)) * sigma
         std, tr_sigma, mean = posterior(A[rows], sigma, P0, y_clean[rows] + noise)
-        m, seen = S.score(mean, x_true, grid, coverage_all)
+        m, seen = S.score(mean, x_true, grid, coverage_all, std)
         run_ = {"variant": name, "n": int(budget), "unit": unit, "n_observations": int(len(rows)),
                 "mean_posterior_std": float(np.mean(std)),
                 "mean_posterior_std_seen": float(np.mean(std[seen])),
                 "trace_posterior_cov": tr_sigma,
-                **{k: m[k] for k in ("psnr_db", "pearson_r", "ssim")}}
+                **{k: m[k] for k in ("psnr_db", "pearson_r", "ssim", "std_calibration")}}
         if seed is not None:
             run_["seed"] = int(seed)
         runs.append(run_)
@@ -387,7 +387,7 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
                                for k in ("mean_posterior_std", "psnr_db")},
                "runs": runs, "seconds": seconds,
                "identifiability": summary(res, grid),
-               "package_version": __import__("moonshine").__version__}
+               "experiment": exp.name, "package_version": __import__("moonshine").__version__}
 
     def build(tmp):
         _write_schedule(tmp / "schedule.csv", design, utc, sites, bins, blocks, nights)
@@ -405,7 +405,7 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
             _figures(tmp / "figures", grid, x_true, maps, runs, design, utc, unit, res)
         return metrics
 
-    S.publish(plan_dir(exp), build)
+    S.publish(plan_dir(exp), build, exp.name)
     return metrics
 
 

@@ -647,12 +647,15 @@ def _json_safe(v):
     return v
 
 
-def score(x_hat, x_true, grid, coverage):
-    """Metrics of one reconstruction over the pixels the data see (coverage mask)."""
+def score(x_hat, x_true, grid, coverage, x_std=None):
+    """Metrics of one reconstruction over the pixels the data see (coverage mask), with
+    how well its posterior std ``x_std`` (if given) describes its error there."""
     from . import metrics as M
 
     seen = M.coverage_mask(coverage)
     out = M.map_metrics(x_hat, x_true, grid, seen)
+    if x_std is not None:
+        out["std_calibration"] = M.std_calibration(x_hat, x_std, x_true, seen)
     out["regions"] = {name: M.map_metrics(x_hat, x_true, grid,
                                           seen & M.longitude_mask(grid, lo, hi))
                       for name, (lo, hi) in REGIONS_DEG.items()}
@@ -805,7 +808,7 @@ def write_fits(path, grid, x, band_names, what):
     return path
 
 
-@stage("report", "7", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
+@stage("report", "8", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
                                  "reconstruct"), sections=("output",))
 def report_stage(ctx, out):
     import time
@@ -825,20 +828,20 @@ def report_stage(ctx, out):
     bar = ctx.progress("report", 4, unit="steps")  # scores, resolution, figures, files
     runs = []
     for k, psnr in enumerate(levels):
-        m, seen = score(x_hat_l[k], x_true, grid, coverage)
+        m, seen = score(x_hat_l[k], x_true, grid, coverage, x_std_l[k])
         runs.append({"noise_psnr_db": psnr, **m, "strength": diags[k]["strength"]})
     if "x_hat_variants" in rc:
         variants = json.loads(rc.attrs["variants"])
         vdiags = json.loads(rc.attrs["variant_diagnostics"])
-        x_var = rc["x_hat_variants"][:]
+        x_var, s_var = rc["x_hat_variants"][:], rc["x_std_variants"][:]
         runs = [{"variant": v, "noise_psnr_db": psnr,
-                 **score(x_var[i, k], x_true, grid, coverage)[0],
+                 **score(x_var[i, k], x_true, grid, coverage, s_var[i, k])[0],
                  "strength": vdiags[i][k]["strength"]}
                 for i, v in enumerate(variants) for k, psnr in enumerate(levels)]
     seconds = {name: float(ctx.inputs[name].attrs.get("seconds", 0.0))
                for name in ctx.inputs.paths}
-    metrics = {**{k: runs[0][k] for k in ("psnr_db", "pearson_r", "ssim", "regions",
-                                          "hemispheres", "all_pixels", "strength")},
+    metrics = {**{k: runs[0][k] for k in ("psnr_db", "pearson_r", "ssim", "std_calibration",
+                                          "regions", "hemispheres", "all_pixels", "strength")},
                "n_observations": int(tr["A"].shape[0]), "n_pixels": int(grid.n_pix),
                "n_pixels_seen": int(np.sum(coverage > 0)),
                "n_pixels_scored": int(seen.sum()),
@@ -896,7 +899,7 @@ def report_stage(ctx, out):
         seconds["report"] = time.perf_counter() - t_start
         return metrics
 
-    publish(ctx.results_dir, build)
+    publish(ctx.results_dir, build, ctx.exp.name)
     bar.close()
 
 
@@ -925,7 +928,7 @@ def provenance(exp):
         inputs[truth.file] = _sha256(exp._base_dir / truth.file)
     if getattr(exp, "observations", None) is not None:
         inputs[exp.observations.file] = _sha256(exp._base_dir / exp.observations.file)
-    return {"package_version": __import__("moonshine").__version__,
+    return {"experiment": exp.name, "package_version": __import__("moonshine").__version__,
             "config_sha256": hashlib.sha256(exp.canonical_json().encode()).hexdigest(),
             "inputs_sha256": inputs}
 
@@ -936,10 +939,11 @@ RESULT_ENTRIES = frozenset({
     "plan.md", "schedule.csv", "x_hat.fits", "x_std.fits", "x_true.fits"})
 
 
-def check_replaceable(folder):
+def check_replaceable(folder, experiment):
     """Refuse to replace ``folder`` unless it is absent, empty or a results folder (its
-    ``metrics.json`` and nothing but :data:`RESULT_ENTRIES`): publishing swaps the whole
-    folder, and must never delete a user's files."""
+    ``metrics.json`` and nothing but :data:`RESULT_ENTRIES`) of the same ``experiment``
+    name: publishing swaps the whole folder, and must never delete a user's files or
+    another experiment's result."""
     import os
     from pathlib import Path
 
@@ -964,9 +968,16 @@ def check_replaceable(folder):
         shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
         raise ValueError(f"output.dir: {folder} holds files a result does not ({shown}), "
                          "which publishing would delete; move them or give another folder")
+    try:
+        earlier = json.loads((folder / "metrics.json").read_text()).get("experiment")
+    except (OSError, ValueError, AttributeError):  # unreadable: judged by its entries alone
+        earlier = None
+    if earlier is not None and earlier != experiment:
+        raise ValueError(f"output.dir: {folder} holds the result of experiment {earlier!r}, "
+                         f"not {experiment!r}; give another folder or remove it")
 
 
-def publish(final, build):
+def publish(final, build, experiment):
     """Write a results folder atomically: ``build(tmp)`` fills a temporary folder beside it.
 
     ``build`` returns the metrics dict, written last as ``metrics.json``; the folder
@@ -978,7 +989,7 @@ def publish(final, build):
     from .cache import new_temporary
 
     final = Path(final)
-    check_replaceable(final)
+    check_replaceable(final, experiment)
     try:
         final.parent.mkdir(parents=True, exist_ok=True)
         tmp = new_temporary(final.parent, f".{final.name}.", folder_too=True)
@@ -1015,5 +1026,5 @@ def sculpture_stage(ctx, out):
         metrics["seconds"] = {"sculpture": metrics["seconds"]}
         return metrics
 
-    publish(ctx.results_dir, build)
+    publish(ctx.results_dir, build, ctx.exp.name)
 

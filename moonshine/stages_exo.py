@@ -338,7 +338,7 @@ def exo_report_stage(ctx, out):
                                  rc)
         return metrics
 
-    S.publish(ctx.results_dir, build)
+    S.publish(ctx.results_dir, build, ctx.exp.name)
 
 
 def _fitted_transfer(exp, tr, rc):

@@ -602,7 +602,7 @@ def _tables(folder, runs):
     (folder / "runs.md").write_text("\n".join(md) + "\n")
 
 
-@stage("report", "5", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
+@stage("report", "6", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
                                  "reconstruct"), sections=("output",), kinds=KIND)
 def planet_report_stage(ctx, out):
     import time
@@ -627,7 +627,7 @@ def planet_report_stage(ctx, out):
         has_data = np.isfinite(y).any(axis=0)
         rows = rows_of[s][has_data]
         cov, frac, row_sums = _contribution(A, rows, grid)
-        m, seen = S.score(x_hat_r[r], x_true, grid, cov)
+        m, seen = S.score(x_hat_r[r], x_true, grid, cov, x_std_r[r])
         flat = S.uniform_fit(S.uniform_fit_levels(row_sums, y[:, has_data], sigma[:, has_data]),
                              x_true, grid, cov)
         per_band = {}
@@ -638,8 +638,8 @@ def planet_report_stage(ctx, out):
                               "n_observations": int(rc["n_used"][r, b]),
                               "strength": float(np.ravel(diags[r][b]["strength"])[0])}
         lat = np.degrees(grid.lat_rad)
-        res = {**desc, **{q: m[q] for q in ("psnr_db", "pearson_r", "ssim", "regions",
-                                            "hemispheres")},
+        res = {**desc, **{q: m[q] for q in ("psnr_db", "pearson_r", "ssim", "std_calibration",
+                                            "regions", "hemispheres")},
                "lon_profile_r": float(np.mean([v["lon_profile_r"] for v in per_band.values()])),
                "uniform_fit_psnr_db": flat["psnr_db"],
                "n_observations": int(len(rows)), "n_pixels_seen": int(np.sum(cov > 0)),
@@ -661,10 +661,11 @@ def planet_report_stage(ctx, out):
     first = combined[0]
     seconds = {name: float(ctx.inputs[name].attrs.get("seconds", 0.0))
                for name in ctx.inputs.paths}
-    metrics = {k: first[k] for k in ("psnr_db", "pearson_r", "ssim", "lon_profile_r", "regions",
-                                     "hemispheres", "n_observations", "n_pixels_seen",
-                                     "n_pixels_scored", "southernmost_latitude_seen_deg",
-                                     "light_fraction_lat_30") if k in first}
+    metrics = {k: first[k] for k in ("psnr_db", "pearson_r", "ssim", "std_calibration",
+                                     "lon_profile_r", "regions", "hemispheres", "n_observations",
+                                     "n_pixels_seen", "n_pixels_scored",
+                                     "southernmost_latitude_seen_deg", "light_fraction_lat_30")
+               if k in first}
     metrics["uniform_fit"] = {"psnr_db": first["uniform_fit_psnr_db"]}  # as the other kinds'
     if "bands" in first:
         metrics["bands"] = first["bands"]
@@ -719,7 +720,7 @@ def planet_report_stage(ctx, out):
         seconds["report"] = time.perf_counter() - t_start
         return metrics
 
-    S.publish(ctx.results_dir, build)
+    S.publish(ctx.results_dir, build, ctx.exp.name)
 
 
 def main_band(bands):

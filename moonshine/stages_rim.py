@@ -195,7 +195,7 @@ def _combine_realizations(ctx, metrics):
     metrics["realization_rule"] = ("repeat j >= 1 draws the noise of level k from "
                                    "default_rng([noise.seed, k, j]); metrics are means over the "
                                    "repeats, spread: sample std, standard error of the mean, "
-                                   "extremes; maps and figures are of repeat 0")
+                                   "extremes; maps, figures and std_calibration are of repeat 0")
     if "runs" in metrics:
         metrics["runs"] = combined
 
@@ -239,7 +239,7 @@ def rim_report_stage(ctx, out):
         metrics["seconds"]["report"] = time.perf_counter() - t_start
         return metrics
 
-    publish(ctx.results_dir, build)
+    publish(ctx.results_dir, build, ctx.exp.name)
 
 
 # --- figures ------------------------------------------------------------------------

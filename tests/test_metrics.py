@@ -1,7 +1,7 @@
 """Image-quality metrics against closed forms and an explicit-loop SSIM (Wang et al. 2004)."""
 
 import numpy as np
-from scipy.stats import pearsonr
+from scipy.stats import norm, pearsonr
 
 from moonshine.grids import LatLonGrid
 from moonshine.metrics import (
@@ -13,6 +13,7 @@ from moonshine.metrics import (
     psnr_db,
     ssim,
     ssim_map,
+    std_calibration,
 )
 
 
@@ -108,6 +109,27 @@ def test_map_and_hemisphere_metrics():
     # Multi-band: PSNR pools all bands' masked pixels.
     two = map_metrics(np.stack([truth + 0.1, truth - 0.1]), np.stack([truth, truth]), grid)
     assert np.isclose(two["psnr_db"], 20.0)
+
+
+def test_std_calibration_exact_case_and_gaussian_fractions():
+    truth = np.zeros(4)
+    # Errors of 0.5, 1.5 and 3 posterior stds; the fourth pixel is masked out.
+    est, std = np.array([0.05, -0.3, 3.0, 9.0]), np.array([0.1, 0.2, 1.0, 1.0])
+    c = std_calibration(est, std, truth, np.array([True, True, True, False]))
+    assert c == {"within_1_std": 1 / 3, "within_2_std": 2 / 3,
+                 "rms_z": np.sqrt((0.25 + 2.25 + 9.0) / 3), "n": 3}
+    # A zero or non-finite std says nothing and is left out; none left: None.
+    c = std_calibration(est, np.array([0.1, 0.0, np.nan, 1.0]), truth)
+    assert c["n"] == 2 and c["within_1_std"] == 0.5
+    assert std_calibration(est, np.zeros(4), truth)["rms_z"] is None
+    # Errors drawn from the stated std: the normal distribution's 68.3% and 95.4%.
+    rng = np.random.default_rng(2)
+    std = rng.uniform(0.01, 0.2, (3, 20_000))
+    est = std * rng.standard_normal(std.shape)
+    c = std_calibration(est, std, np.zeros_like(est))
+    assert abs(c["within_1_std"] - (norm.cdf(1) - norm.cdf(-1))) < 0.005
+    assert abs(c["within_2_std"] - (norm.cdf(2) - norm.cdf(-2))) < 0.003
+    assert abs(c["rms_z"] - 1.0) < 0.01 and c["n"] == 60_000
 
 
 def test_summarize_realizations_means_and_spread():

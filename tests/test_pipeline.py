@@ -9,6 +9,7 @@ import json
 import sys
 
 import h5py
+import numpy as np
 import pytest
 
 from .conftest import ROOT, run_cli
@@ -36,11 +37,18 @@ def test_run_succeeds_and_writes_results(ci_run):
     for key in ("psnr_db", "pearson_r", "ssim", "n_observations", "n_pixels", "n_pixels_seen",
                 "seconds"):
         assert key in metrics
+    assert metrics["experiment"] == "ci-small"
     assert set(metrics["seconds"]) >= {"ephemeris", "transfer", "reconstruct", "report"}
     with h5py.File(out / "reconstruction.h5", "r") as f:
         assert {"x_hat", "x_std", "x_true", "coverage"} <= set(f)
         assert f["x_hat"].shape == f["x_true"].shape == (1, metrics["n_pixels"])
+        z = np.abs(f["x_hat"][0] - f["x_true"][0]) / f["x_std"][0]
+        z = z[f["coverage"][:] > 1e-3 * f["coverage"][:].max()]
         assert json.loads(f.attrs["config"])["name"] == "ci-small"
+    cal = metrics["std_calibration"]  # the stated std against the actual error
+    assert cal["n"] == metrics["n_pixels_scored"] == z.size
+    assert cal["within_1_std"] == pytest.approx(np.mean(z <= 1))
+    assert cal["rms_z"] == pytest.approx(np.sqrt(np.mean(z**2)))
     for fig in ("maps", "truth", "reconstruction", "error", "posterior_std", "coverage",
                 "light_curve", "visible_regions"):
         assert (out / "figures" / f"{fig}.png").stat().st_size > 10_000
@@ -50,8 +58,6 @@ def test_resolution_is_that_of_the_transfer_matrix(ci_run):
     """The reconstruct stage keeps the resolution of the normal equations it solved; the
     same R from the transfer file's rows (an independent accumulation) at the strength
     metrics.json reports, and the report's summary of it."""
-    import numpy as np
-
     from moonshine.config import load
     from moonshine.identifiability import resolution_from_transfer
 

@@ -1,5 +1,7 @@
 """Stage helpers with exact answers."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -104,15 +106,29 @@ def test_a_results_folder_with_a_users_files_is_not_replaced(tmp_path):
     folder = tmp_path / "results" / "t"
     (folder / "figures").mkdir(parents=True)
     (folder / "metrics.json").write_text("{}")
-    check_replaceable(folder)  # an earlier result: replaceable
+    check_replaceable(folder, "t")  # an earlier result: replaceable
     (folder / "notes.txt").write_text("mine")
     with pytest.raises(ValueError, match=r"output.dir: .* \(notes.txt\), which publishing"):
-        publish(folder, lambda tmp: {"psnr_db": 1.0})
+        publish(folder, lambda tmp: {"psnr_db": 1.0}, "t")
     assert (folder / "notes.txt").read_text() == "mine"
     with pytest.raises(ValueError, match="is a file"):
-        check_replaceable(folder / "notes.txt")
+        check_replaceable(folder / "notes.txt", "t")
     with pytest.raises(ValueError, match=r"cannot make .*sub: .*notes.txt is a file"):
-        check_replaceable(folder / "notes.txt" / "sub")
+        check_replaceable(folder / "notes.txt" / "sub", "t")
+
+
+def test_another_experiments_result_is_not_replaced(tmp_path):
+    from moonshine.stages import check_replaceable, publish
+
+    folder = tmp_path / "shared-dir"
+    publish(folder, lambda tmp: {"psnr_db": 1.0, "experiment": "earth-year"}, "earth-year")
+    publish(folder, lambda tmp: {"psnr_db": 2.0, "experiment": "earth-year"}, "earth-year")
+    with pytest.raises(ValueError, match=r"output.dir: .*shared-dir holds the result of "
+                                         r"experiment 'earth-year', not 'mars-sim'"):
+        check_replaceable(folder, "mars-sim")
+    assert json.loads((folder / "metrics.json").read_text())["psnr_db"] == 2.0
+    (folder / "metrics.json").write_text("{not json")  # judged by its entries alone
+    check_replaceable(folder, "mars-sim")
 
 
 def test_a_fixed_strength_too_small_is_a_value_error_naming_the_field():
