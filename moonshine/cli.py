@@ -2,6 +2,7 @@
 
 import logging
 import sys
+import threading
 import warnings
 
 import click
@@ -9,16 +10,37 @@ import click
 from . import __version__
 
 
+class _StopCheckedBar:
+    """A progress bar whose every update raises the interrupt a swallowing frame ate.
+
+    A signal handler's exception raised inside a garbage-collector callback or a
+    ``__del__`` (dask.distributed runs one per collection) is printed and ignored, and
+    the run would go on: work that shows progress stops at its next update instead.
+    """
+
+    def __init__(self, bar):
+        self._bar = bar
+
+    def update(self, n=1):
+        if _STOP.is_set():
+            raise KeyboardInterrupt
+        self._bar.update(n)
+
+    def close(self):
+        self._bar.close()
+
+
 def _progress_factory(quiet):
     """Progress bars on stderr, shown after one second, only on a terminal."""
     if quiet or not sys.stderr.isatty():
-        from .pipeline import silent
+        from .pipeline import silent as make
+    else:
+        from tqdm import tqdm
 
-        return silent
-    from tqdm import tqdm
-
-    return lambda desc, total, **kw: tqdm(total=total, desc=desc, delay=1.0, file=sys.stderr,
-                                          leave=False, dynamic_ncols=True, **kw)
+        def make(desc, total, **kw):
+            return tqdm(total=total, desc=desc, delay=1.0, file=sys.stderr, leave=False,
+                        dynamic_ncols=True, **kw)
+    return lambda desc, total, **kw: _StopCheckedBar(make(desc, total, **kw))
 
 
 def _fail(message):
@@ -113,6 +135,8 @@ def _run(config, cache_dir, until, force, quiet, verbose, scheduler="local", com
     dask_level = logging.INFO if verbose else logging.CRITICAL if quiet else logging.WARNING
 
     def summary(rec):
+        if _STOP.is_set():  # an interrupt swallowed during the stage: stop before the next
+            raise KeyboardInterrupt
         log.info("%s: %s in %.2f s (key %s) -> %s", rec["name"],
                  "computed" if rec.get("computed") else "cached", rec["seconds"],
                  (rec.get("key") or "-")[:16], rec["path"])
@@ -131,6 +155,8 @@ def _run(config, cache_dir, until, force, quiet, verbose, scheduler="local", com
         _fail(str(e))
     except KeyboardInterrupt:
         click.echo("interrupted: completed stages are kept in the cache", err=True)
+        if scheduler.startswith("dask"):
+            _silence_stderr()
         sys.exit(130)
     missing = [r["name"] for r in records if r["status"] == "not built"]
     if missing and not quiet:
@@ -216,13 +242,40 @@ class _Group(click.Group):
 def main():
     """moonshine: diffuse reflectance imaging with the Moon, planets and sculptures."""
     import signal
-    import threading
 
+    _STOP.clear()  # a library caller may invoke main more than once
+    sys.unraisablehook = _unraisable
     # `timeout`, `kill` and batch schedulers stop with SIGTERM: unwind as for Ctrl-C, so
     # temporary files are removed and completed stages kept.
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGINT, _interrupted)
         signal.signal(signal.SIGTERM, _interrupted)
+
+
+#: Set by the first Ctrl-C or SIGTERM, for the checks that re-raise a swallowed one.
+_STOP = threading.Event()
+
+
+def _silence_stderr():
+    """Send what is left of stderr to the null device.
+
+    An interrupted dask.distributed start leaves a half-made cluster whose atexit close
+    and nanny tasks print tracebacks that change nothing; after the interrupt's message
+    nothing else is worth reading.
+    """
+    import os
+
+    sys.stderr.flush()
+    null = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(null, 2)
+    os.close(null)
+
+
+def _unraisable(unraisable, default=sys.unraisablehook):
+    """After an interrupt, exceptions Python cannot raise (a ``__del__``, a gc callback)
+    are the interrupt or what it broke there; :data:`_STOP` re-raises the interrupt."""
+    if not _STOP.is_set():
+        default(unraisable)
 
 
 def _interrupted(signum, frame):
@@ -231,6 +284,7 @@ def _interrupted(signum, frame):
     import os
     import signal
 
+    _STOP.set()
     signal.signal(signal.SIGINT, lambda *_: os._exit(130))
     signal.signal(signal.SIGTERM, lambda *_: os._exit(130))
     raise KeyboardInterrupt

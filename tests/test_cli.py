@@ -137,6 +137,46 @@ def test_sigterm_unwinds_like_ctrl_c(tmp_path):
     assert not [p for p in tmp_path.rglob(".*") if not p.name.endswith(".lock")]
 
 
+_SWALLOWED_INTERRUPT = """
+import os, signal, sys
+from moonshine import cli, ephemeris
+
+states = ephemeris.body_states
+
+
+class Swallower:  # as dask.distributed's garbage-collector callback: exceptions ignored
+    def __del__(self):
+        os.kill(os.getpid(), signal.SIGINT)
+        for _ in range(10_000):  # the handler runs in this frame
+            pass
+
+
+def body_states(t):
+    Swallower()
+    print("the interrupt was swallowed", file=sys.stderr)
+    return states(t)
+
+
+ephemeris.body_states = body_states
+cli.main(sys.argv[1:])
+"""
+
+
+def test_an_interrupt_swallowed_by_a_callback_still_stops_the_run(tmp_path):
+    """Ctrl-C during a ``__del__`` or gc callback is printed and ignored by Python; the
+    run must stop all the same, at its next progress update."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-c", _SWALLOWED_INTERRUPT, "run", str(CI),
+                        "--cache-dir", str(tmp_path / "cache")], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=300)
+    assert r.stderr.splitlines() == ["the interrupt was swallowed",  # not printed again
+                                     "interrupted: completed stages are kept in the cache"]
+    assert r.returncode == 130  # the run stopped anyway
+    assert not (tmp_path / "results").exists()
+
+
 def test_summary_names_the_uniform_fit(tmp_path):
     from moonshine.cli import _result_summary
 

@@ -89,6 +89,28 @@ def test_killed_runs_recover_bit_identical(reference, tmp_path):
 
 
 @pytest.mark.slow
+def test_an_interrupted_dask_start_prints_no_traceback(tmp_path):
+    """Ctrl-C while ``dask:local`` starts its cluster, or once it runs: exit 130, the
+    interrupt's message last and no traceback (distributed's atexit and nanny ones are
+    suppressed); under ``--quiet`` the message alone."""
+    message = "interrupted: completed stages are kept in the cache"
+    for k, when in enumerate(np.linspace(1.0, 4.0, 8)):
+        quiet = ["--quiet"] if k % 2 else []
+        p = subprocess.Popen(_args(tmp_path / f"c{k}") + ["--scheduler", "dask:local:2"] + quiet,
+                             cwd=tmp_path, env=ENV, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+        time.sleep(when)
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=120)
+        lines = err.splitlines()
+        # CPython may end an interrupted dask run by re-raising SIGINT: a shell's 130 too.
+        assert p.returncode in (130, -signal.SIGINT), f"at {when:.1f} s: {err}"
+        assert lines[-1] == message, f"at {when:.1f} s: {err}"
+        assert "Traceback" not in err and "Exception ignored" not in err, err
+        assert not quiet or lines == [message], f"at {when:.1f} s: {err}"
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("damage", ["truncate", "zero", "wrong-key"])
 def test_corrupt_cache_files_are_recomputed(reference, tmp_path, damage):
     ref, _, _ = reference
