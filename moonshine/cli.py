@@ -1,6 +1,9 @@
 """The ``moonshine`` command line: parse, validate, run the pipeline, print a summary."""
 
+import functools
 import logging
+import os
+import signal
 import sys
 import threading
 import warnings
@@ -8,6 +11,13 @@ import warnings
 import click
 
 from . import __version__
+
+# A dask:local worker is a spawned process that imports this module first, as its
+# parent's main module.  A terminal's Ctrl-C reaches the whole process group, but the
+# parent owns the interrupt: it closes its workers, and they exit when it dies
+# (distributed's parent-alive pipe).  The name is executor.WORKER_ENV.
+if os.environ.get("MOONSHINE_DASK_WORKER"):
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 class _StopCheckedBar:
@@ -155,7 +165,7 @@ def _run(config, cache_dir, until, force, quiet, verbose, scheduler="local", com
         _fail(str(e))
     except KeyboardInterrupt:
         click.echo("interrupted: completed stages are kept in the cache", err=True)
-        if scheduler.startswith("dask"):
+        if scheduler.startswith("dask") and not verbose:
             _silence_stderr()
         sys.exit(130)
     missing = [r["name"] for r in records if r["status"] == "not built"]
@@ -241,10 +251,9 @@ class _Group(click.Group):
 @click.version_option(__version__, prog_name="moonshine")
 def main():
     """moonshine: diffuse reflectance imaging with the Moon, planets and sculptures."""
-    import signal
-
     _STOP.clear()  # a library caller may invoke main more than once
-    sys.unraisablehook = _unraisable
+    if getattr(sys.unraisablehook, "func", None) is not _unraisable:
+        sys.unraisablehook = functools.partial(_unraisable, default=sys.unraisablehook)
     # `timeout`, `kill` and batch schedulers stop with SIGTERM: unwind as for Ctrl-C, so
     # temporary files are removed and completed stages kept.
     if threading.current_thread() is threading.main_thread():
@@ -261,19 +270,24 @@ def _silence_stderr():
 
     An interrupted dask.distributed start leaves a half-made cluster whose atexit close
     and nanny tasks print tracebacks that change nothing; after the interrupt's message
-    nothing else is worth reading.
+    nothing else is worth reading.  Only for the command's own stderr (not a caller's
+    captured stream: CliRunner, a notebook).
     """
-    import os
-
+    try:
+        if sys.stderr.fileno() != 2:
+            return
+    except (AttributeError, OSError, ValueError):  # not backed by a file descriptor
+        return
     sys.stderr.flush()
     null = os.open(os.devnull, os.O_WRONLY)
     os.dup2(null, 2)
     os.close(null)
 
 
-def _unraisable(unraisable, default=sys.unraisablehook):
+def _unraisable(unraisable, default):
     """After an interrupt, exceptions Python cannot raise (a ``__del__``, a gc callback)
-    are the interrupt or what it broke there; :data:`_STOP` re-raises the interrupt."""
+    are the interrupt or what it broke there; :data:`_STOP` re-raises the interrupt.
+    Before it, ``default`` (the hook this one wraps) reports them."""
     if not _STOP.is_set():
         default(unraisable)
 
@@ -281,9 +295,6 @@ def _unraisable(unraisable, default=sys.unraisablehook):
 def _interrupted(signum, frame):
     """The first Ctrl-C or SIGTERM unwinds (cleaning up); a second one while that runs
     exits 130 at once (a temporary file left behind never looks complete)."""
-    import os
-    import signal
-
     _STOP.set()
     signal.signal(signal.SIGINT, lambda *_: os._exit(130))
     signal.signal(signal.SIGTERM, lambda *_: os._exit(130))

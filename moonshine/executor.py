@@ -225,6 +225,26 @@ def _set_dask_log_level(level):
             logger.setLevel(level)
 
 
+#: Set in the environment of ``dask:local`` workers: the command's main module, which a
+#: spawned worker imports first, then leaves Ctrl-C to the parent (``moonshine.cli``).
+WORKER_ENV = "MOONSHINE_DASK_WORKER"
+
+
+@contextmanager
+def _environ(key, value):
+    """``os.environ[key] = value`` inside the block, for the processes started there
+    (they inherit the environment at spawn); the old value after it."""
+    old = os.environ.get(key)
+    os.environ[key] = value
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = old
+
+
 @contextmanager
 def _dask_log_env(level):
     """Worker processes read their log level from the environment when they import
@@ -234,16 +254,9 @@ def _dask_log_env(level):
         return
     name = logging.getLevelName(level).lower()
     quieter = logging.getLevelName(max(level, logging.WARNING)).lower()
-    key, old = "DASK_DISTRIBUTED__LOGGING", os.environ.get("DASK_DISTRIBUTED__LOGGING")
-    os.environ[key] = repr({"distributed": name, "distributed.client": quieter,
-                            "distributed.gc": quieter})
-    try:
+    with _environ("DASK_DISTRIBUTED__LOGGING", repr({
+            "distributed": name, "distributed.client": quieter, "distributed.gc": quieter})):
         yield
-    finally:
-        if old is None:
-            os.environ.pop(key, None)
-        else:
-            os.environ[key] = old
 
 
 @contextmanager
@@ -274,6 +287,7 @@ def get_executor(spec="local", *, threads_per_worker=1, memory_limit="auto", log
                 _set_dask_log_level(log_level)
             stack.enter_context(_dask_log_env(log_level))  # also for workers restarted later
             if kind == "dask-local":
+                stack.enter_context(_environ(WORKER_ENV, "1"))
                 cluster = LocalCluster(
                     n_workers=arg, threads_per_worker=threads_per_worker, processes=True,
                     host="127.0.0.1", dashboard_address=None, memory_limit=memory_limit,
@@ -290,7 +304,13 @@ def get_executor(spec="local", *, threads_per_worker=1, memory_limit="auto", log
                                               f"{connect_timeout:g} s ({reason})") from None
                 ex = DaskExecutor(client, name=arg)
         stack.callback(ex.close)
-        yield ex
+        try:
+            yield ex
+        except KeyboardInterrupt:
+            if kind != "local":  # the interrupted tasks' teardown errors change nothing
+                _set_dask_log_level(logging.CRITICAL)
+                logging.getLogger("asyncio").setLevel(logging.CRITICAL)  # their tasks'
+            raise
 
 
 # --- transfer rows on workers ------------------------------------------------------------

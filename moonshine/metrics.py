@@ -111,7 +111,8 @@ def std_calibration(x_hat, x_std, x_true, mask=None):
     95.4%, and the root mean square of ``z`` is 1.  Smaller fractions (rms above 1) mean
     the std claims too little: a prior's bias, e.g. structure it smooths away, is not in
     it.  Pixel errors are correlated, so these describe; they are not a test.  Returns
-    ``{"within_1_std", "within_2_std", "rms_z", "n"}`` (None for no such pixel).
+    ``{"within_1_std", "within_2_std", "rms_z", "n"}``: ``n`` values (pixels x bands)
+    with a usable std; None for none.
     """
     a, t = _select(x_hat, x_true, mask)
     std = _select(x_std, x_true, mask)[0]
@@ -121,6 +122,19 @@ def std_calibration(x_hat, x_std, x_true, mask=None):
     z = np.abs(a[ok] - t[ok]) / std[ok]
     return {"within_1_std": float(np.mean(z <= 1)), "within_2_std": float(np.mean(z <= 2)),
             "rms_z": float(np.sqrt(np.mean(z**2))), "n": int(ok.sum())}
+
+
+def pool_std_calibrations(calibrations):
+    """:func:`std_calibration` of the values of several maps together (e.g. repeats of
+    one experiment), from each map's: fractions weighted by ``n``, ``rms_z`` pooled."""
+    used = [c for c in calibrations if c["n"]]
+    n = sum(c["n"] for c in used)
+    if not n:
+        return {"within_1_std": None, "within_2_std": None, "rms_z": None, "n": 0}
+    out = {k: float(sum(c[k] * c["n"] for c in used) / n)
+           for k in ("within_1_std", "within_2_std")}
+    out["rms_z"] = float(np.sqrt(sum(c["rms_z"] ** 2 * c["n"] for c in used) / n))
+    return {**out, "n": int(n)}
 
 
 def hemisphere_metrics(x_hat, x_true, grid, mask=None):

@@ -387,7 +387,7 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
                                for k in ("mean_posterior_std", "psnr_db")},
                "runs": runs, "seconds": seconds,
                "identifiability": summary(res, grid),
-               "experiment": exp.name, "package_version": __import__("moonshine").__version__}
+               "package_version": __import__("moonshine").__version__}
 
     def build(tmp):
         _write_schedule(tmp / "schedule.csv", design, utc, sites, bins, blocks, nights)

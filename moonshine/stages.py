@@ -928,7 +928,7 @@ def provenance(exp):
         inputs[truth.file] = _sha256(exp._base_dir / truth.file)
     if getattr(exp, "observations", None) is not None:
         inputs[exp.observations.file] = _sha256(exp._base_dir / exp.observations.file)
-    return {"experiment": exp.name, "package_version": __import__("moonshine").__version__,
+    return {"package_version": __import__("moonshine").__version__,
             "config_sha256": hashlib.sha256(exp.canonical_json().encode()).hexdigest(),
             "inputs_sha256": inputs}
 
@@ -969,9 +969,10 @@ def check_replaceable(folder, experiment):
         raise ValueError(f"output.dir: {folder} holds files a result does not ({shown}), "
                          "which publishing would delete; move them or give another folder")
     try:
-        earlier = json.loads((folder / "metrics.json").read_text()).get("experiment")
-    except (OSError, ValueError, AttributeError):  # unreadable: judged by its entries alone
+        earlier = json.loads((folder / "metrics.json").read_text())
+    except (OSError, ValueError):  # unreadable: judged by its entries alone
         earlier = None
+    earlier = earlier.get("experiment") if isinstance(earlier, dict) else None
     if earlier is not None and earlier != experiment:
         raise ValueError(f"output.dir: {folder} holds the result of experiment {earlier!r}, "
                          f"not {experiment!r}; give another folder or remove it")
@@ -980,8 +981,9 @@ def check_replaceable(folder, experiment):
 def publish(final, build, experiment):
     """Write a results folder atomically: ``build(tmp)`` fills a temporary folder beside it.
 
-    ``build`` returns the metrics dict, written last as ``metrics.json``; the folder
-    then replaces ``final`` by renames, so a reader never sees half a result.
+    ``build`` returns the metrics dict, written last as ``metrics.json`` with the
+    ``experiment`` name first; the folder then replaces ``final`` by renames, so a reader
+    never sees half a result.
     """
     import shutil
     from pathlib import Path
@@ -997,7 +999,7 @@ def publish(final, build, experiment):
         raise ValueError(f"output.dir: cannot write {final}: {e.strerror or e}") from None
     try:
         (tmp / "figures").mkdir()
-        metrics = build(tmp)
+        metrics = {"experiment": experiment, **build(tmp)}
         (tmp / "metrics.json").write_text(json.dumps(_json_safe(metrics), indent=2))
         old = final.with_name(f".{final.name}.old")
         if final.exists():
@@ -1012,7 +1014,7 @@ def publish(final, build, experiment):
 
 # --- sculpture ----------------------------------------------------------------------
 
-@stage("sculpture", "2", sections=("sculpture", "noise"))
+@stage("sculpture", "3", sections=("sculpture", "noise"))
 def sculpture_stage(ctx, out):
     """Sec. 2 / Fig. 1: transfer spectra and reconstructions of synthetic scenes."""
     from .sculpture_analysis import run as run_sculpture

@@ -567,7 +567,7 @@ def combine_realizations(runs, results, n_real):
     realizations (:func:`moonshine.metrics.summarize_realizations`) with ``realizations``,
     ``spread`` and ``per_realization``; with one realization, ``results`` unchanged.
     """
-    from .metrics import summarize_realizations
+    from .metrics import pool_std_calibrations, summarize_realizations
 
     if n_real <= 1:
         return list(range(len(runs))), list(results)
@@ -579,6 +579,8 @@ def combine_realizations(runs, results, n_real):
         per = [results[r] for r in idx]
         mean, spread = summarize_realizations(per, SPREAD_KEYS)
         mean.pop("realization", None)
+        if "std_calibration" in mean:  # over the values of all repeats, not a mean of rms
+            mean["std_calibration"] = pool_std_calibrations([p["std_calibration"] for p in per])
         keep = ("realization",) + SPREAD_KEYS + ("n_observations", "strength")
         combined.append({**mean, "realizations": len(per), "spread": spread,
                          "per_realization": [{q: p[q] for q in keep if q in p} for p in per]})

@@ -1,6 +1,7 @@
 """The command line's contract: bad input is one line naming the option or file, the value
 and what is allowed, exit status 2, no traceback; ``--quiet`` keeps stderr empty."""
 
+import os
 import socket
 import time
 
@@ -173,7 +174,38 @@ def test_an_interrupt_swallowed_by_a_callback_still_stops_the_run(tmp_path):
                        capture_output=True, text=True, timeout=300)
     assert r.stderr.splitlines() == ["the interrupt was swallowed",  # not printed again
                                      "interrupted: completed stages are kept in the cache"]
-    assert r.returncode == 130  # the run stopped anyway
+    assert r.returncode == 130  # the run stopped anyway, inside the stage:
+    assert not list((tmp_path / "cache").rglob("*.h5"))
+
+
+def test_dask_local_workers_leave_ctrl_c_to_their_parent():
+    """A spawned worker imports the command's module first, with WORKER_ENV set."""
+    import subprocess
+    import sys
+
+    from moonshine.executor import WORKER_ENV
+
+    probe = ("import signal, moonshine.cli; "
+             "print(signal.getsignal(signal.SIGINT) in (signal.SIG_IGN, 1))")
+    for env, handler in (({WORKER_ENV: "1"}, "True"), ({}, "False")):
+        r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                           env={k: v for k, v in os.environ.items() if k != WORKER_ENV} | env)
+        assert r.stdout.strip() == handler, r.stderr
+
+
+def test_another_experiments_results_folder_is_refused_before_any_work(tmp_path):
+    import yaml
+
+    cfg = yaml.safe_load(CI.read_text())
+    cfg["output"]["dir"] = "shared"
+    path = tmp_path / "mine.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    (tmp_path / "shared").mkdir()
+    (tmp_path / "shared" / "metrics.json").write_text('{"experiment": "earth-year"}')
+    r = run_cli("run", path, "--cache-dir", tmp_path / "c", cwd=tmp_path)
+    assert ("output.dir: shared holds the result of experiment 'earth-year', not 'ci-small'"
+            in _one_line_error(r))
+    assert not list((tmp_path / "c").rglob("*.h5"))
     assert not (tmp_path / "results").exists()
 
 

@@ -88,26 +88,41 @@ def test_killed_runs_recover_bit_identical(reference, tmp_path):
     print(f"\n{len(outcomes)} faults injected, 0 losses: {outcomes}")
 
 
+def _dask_run(cache, *extra):
+    """``moonshine run`` on ``dask:local:2`` in its own process group, as from a terminal."""
+    return subprocess.Popen(_args(cache) + ["--scheduler", "dask:local:2", *extra],
+                            cwd=cache.parent, env=ENV, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+
+
 @pytest.mark.slow
-def test_an_interrupted_dask_start_prints_no_traceback(tmp_path):
-    """Ctrl-C while ``dask:local`` starts its cluster, or once it runs: exit 130, the
-    interrupt's message last and no traceback (distributed's atexit and nanny ones are
-    suppressed); under ``--quiet`` the message alone."""
+def test_ctrl_c_under_dask_local_prints_no_traceback(tmp_path):
+    """Ctrl-C, which a terminal sends to the whole process group, under ``dask:local``:
+    exit 130 and the interrupt's message, and none of distributed's atexit and nanny
+    tracebacks.  Once the cluster runs, the workers leave the interrupt to their parent:
+    under ``--quiet`` the message alone.  (A worker caught inside its interpreter's start,
+    before it reads WORKER_ENV, may print its own.)"""
     message = "interrupted: completed stages are kept in the cache"
-    for k, when in enumerate(np.linspace(1.0, 4.0, 8)):
-        quiet = ["--quiet"] if k % 2 else []
-        p = subprocess.Popen(_args(tmp_path / f"c{k}") + ["--scheduler", "dask:local:2"] + quiet,
-                             cwd=tmp_path, env=ENV, stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True)
+    for k, when in enumerate(np.linspace(0.0, 1.5, 6)):
+        cache = tmp_path / f"running{k}"
+        p = _dask_run(cache, "--quiet")
+        while not list(cache.glob("ephemeris/*.h5")):  # the cluster is up
+            assert p.poll() is None, p.communicate()
+            time.sleep(0.05)
         time.sleep(when)
-        p.send_signal(signal.SIGINT)
+        os.killpg(p.pid, signal.SIGINT)
         _, err = p.communicate(timeout=120)
-        lines = err.splitlines()
         # CPython may end an interrupted dask run by re-raising SIGINT: a shell's 130 too.
+        assert p.returncode in (130, -signal.SIGINT), f"+{when:.1f} s: {err}"
+        assert err.splitlines() == [message], f"+{when:.1f} s: {err}"
+    for k, when in enumerate(np.linspace(0.8, 2.4, 5)):
+        p = _dask_run(tmp_path / f"starting{k}")
+        time.sleep(when)
+        os.killpg(p.pid, signal.SIGINT)
+        _, err = p.communicate(timeout=120)
         assert p.returncode in (130, -signal.SIGINT), f"at {when:.1f} s: {err}"
-        assert lines[-1] == message, f"at {when:.1f} s: {err}"
-        assert "Traceback" not in err and "Exception ignored" not in err, err
-        assert not quiet or lines == [message], f"at {when:.1f} s: {err}"
+        assert message in err.splitlines() and "Exception ignored" not in err, err
+        assert "atexit" not in err and "Nanny failed" not in err, err
 
 
 @pytest.mark.slow

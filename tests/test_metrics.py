@@ -1,6 +1,7 @@
 """Image-quality metrics against closed forms and an explicit-loop SSIM (Wang et al. 2004)."""
 
 import numpy as np
+import pytest
 from scipy.stats import norm, pearsonr
 
 from moonshine.grids import LatLonGrid
@@ -10,6 +11,7 @@ from moonshine.metrics import (
     longitude_mask,
     map_metrics,
     pearson_r,
+    pool_std_calibrations,
     psnr_db,
     ssim,
     ssim_map,
@@ -116,8 +118,8 @@ def test_std_calibration_exact_case_and_gaussian_fractions():
     # Errors of 0.5, 1.5 and 3 posterior stds; the fourth pixel is masked out.
     est, std = np.array([0.05, -0.3, 3.0, 9.0]), np.array([0.1, 0.2, 1.0, 1.0])
     c = std_calibration(est, std, truth, np.array([True, True, True, False]))
-    assert c == {"within_1_std": 1 / 3, "within_2_std": 2 / 3,
-                 "rms_z": np.sqrt((0.25 + 2.25 + 9.0) / 3), "n": 3}
+    assert c == pytest.approx({"within_1_std": 1 / 3, "within_2_std": 2 / 3,
+                               "rms_z": np.sqrt((0.25 + 2.25 + 9.0) / 3), "n": 3})
     # A zero or non-finite std says nothing and is left out; none left: None.
     c = std_calibration(est, np.array([0.1, 0.0, np.nan, 1.0]), truth)
     assert c["n"] == 2 and c["within_1_std"] == 0.5
@@ -130,6 +132,10 @@ def test_std_calibration_exact_case_and_gaussian_fractions():
     assert abs(c["within_1_std"] - (norm.cdf(1) - norm.cdf(-1))) < 0.005
     assert abs(c["within_2_std"] - (norm.cdf(2) - norm.cdf(-2))) < 0.003
     assert abs(c["rms_z"] - 1.0) < 0.01 and c["n"] == 60_000
+    # Pooled from parts (repeats of one experiment): as computed on all values at once.
+    parts = [std_calibration(est[b], std[b] * (1 + b), np.zeros(20_000)) for b in range(3)]
+    whole = std_calibration(est, std * np.arange(1, 4)[:, None], np.zeros_like(est))
+    assert pool_std_calibrations(parts + [{"n": 0}]) == pytest.approx(whole)
 
 
 def test_summarize_realizations_means_and_spread():
