@@ -589,12 +589,15 @@ def combine_realizations(runs, results, n_real):
 
 
 def _tables(folder, runs):
-    # The spread over realizations as flat columns (``psnr_db_std``, ...).
-    runs = [{**r, **{f"{key}_std": sp["std"] for key, sp in r.get("spread", {}).items()}}
+    # The spread over realizations (``psnr_db_std``, ...) and the std's calibration as
+    # flat columns.
+    runs = [{**r, **{f"{key}_std": sp["std"] for key, sp in r.get("spread", {}).items()},
+             **{k: v for k, v in r.get("std_calibration", {}).items() if k != "n"}}
             for r in runs]
     cols = ["sampling", "n", "noise_psnr_db", "n_observations", "realizations", "psnr_db",
             "psnr_db_std", "pearson_r", "pearson_r_std", "ssim", "lon_profile_r",
-            "lon_profile_r_std", "uniform_fit_psnr_db"]
+            "lon_profile_r_std", "uniform_fit_psnr_db", "within_1_std", "within_2_std",
+            "rms_z"]
     cols = [c for c in cols if any(c in r for r in runs)]
     fmt = lambda v: "" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))  # noqa: E731
     csv_lines = [",".join(cols)] + [",".join(fmt(r.get(c)) for c in cols) for r in runs]

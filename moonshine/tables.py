@@ -89,9 +89,11 @@ def runs_table(results_dir, keys=("variant", "sampling", "n", "noise_psnr_db", "
     if not runs:
         raise TableError(f"{path}: no run with a psnr_db (neither in runs nor at the top "
                          "level)")
-    present = [k for k in keys if any(k in r for r in runs)]
-    head = present + ["psnr_db", "pearson_r"]
+    present = [k for k in keys if any(k in r for r in runs)] + ["psnr_db", "pearson_r"]
+    present += [k for k in ("std_calibration.within_1_std", "std_calibration.rms_z")
+                if any(_get(r, k) is not None for r in runs)]
+    head = [k.rpartition(".")[2] for k in present]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in runs:
-        lines.append("| " + " | ".join(_fmt(r.get(k)) for k in head) + " |")
+        lines.append("| " + " | ".join(_fmt(_get(r, k)) for k in present) + " |")
     return "\n".join(lines) + "\n"

@@ -96,6 +96,11 @@ def test_table_of_metrics(tmp_path):
     assert cells["PSNR uniform fit (dB)"] == "12.25"
     r = run_cli("table", "--runs", d, cwd=tmp_path)
     assert r.returncode == 0 and "| 3 | 1.000 | 0.500 |" in r.stdout
+    (d / "metrics.json").write_text('{"runs": [{"n": 3, "psnr_db": 1.0, "pearson_r": 0.5, '
+                                    '"std_calibration": {"within_1_std": 0.25, "rms_z": 4}}]}')
+    r = run_cli("table", "--runs", d, cwd=tmp_path)
+    assert r.stdout.splitlines()[::2] == ["| n | psnr_db | pearson_r | within_1_std | rms_z |",
+                                          "| 3 | 1.000 | 0.500 | 0.250 | 4 |"]
 
 
 def test_quiet_dask_local_keeps_stderr_empty(tmp_path):

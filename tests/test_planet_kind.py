@@ -282,7 +282,8 @@ def test_moonshine_run_small_planet_config(tmp_path):
         assert {"psnr_db", "pearson_r", "ssim", "lon_profile_r", "uniform_fit_psnr_db"} <= set(r)
     assert m["psnr_db"] == m["runs"][0]["psnr_db"]
     assert m["phase_correction"] == "mallama-hilton-2018"
-    assert (out / "runs.csv").read_text().splitlines()[0].startswith("sampling,n,")
+    header = (out / "runs.csv").read_text().splitlines()[0]
+    assert header.startswith("sampling,n,") and header.endswith(",within_1_std,within_2_std,rms_z")
     for fig in ("runs", "longitude_profiles", "contribution", "light_curve", "resolution"):
         assert (out / "figures" / f"{fig}.png").stat().st_size > 1000
     # Identifiability of the run with the most data: 16 rows resolve at most 16 dof.
@@ -322,6 +323,9 @@ def test_realizations_report_the_mean_and_spread_of_repeats(tmp_path):
         assert per[0]["psnr_db"] == pytest.approx(r1["psnr_db"], abs=1e-12)
         assert len(set(np.round(values, 9))) == 3  # the repeats differ
     assert m3["psnr_db"] == m3["runs"][0]["psnr_db"]
+    # The uniform times are the same in every repeat: their values pool three times over.
+    c1, c3 = m1["runs"][1]["std_calibration"], m3["runs"][1]["std_calibration"]
+    assert c3["n"] == 3 * c1["n"] > 0 and 0 <= c3["within_1_std"] <= c3["within_2_std"] <= 1
     # Realization 0's maps are the published ones.
     with h5py.File(tmp_path / "results" / "planet-three" / "reconstruction.h5", "r") as f3, \
             h5py.File(tmp_path / "results" / "planet-one" / "reconstruction.h5", "r") as f1:
