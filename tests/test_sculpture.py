@@ -7,6 +7,7 @@ import pytest
 
 from moonshine import sculpture_analysis as sa
 from moonshine.grids import HealpixGrid, LatLonGrid
+from moonshine.transport import SCULPTURE_SCENES
 from moonshine.transport import sculpture as sc
 
 ALBEDO = 0.5
@@ -169,7 +170,7 @@ def test_run_small(tmp_path):
     json.dumps(m)  # JSON-ready
     spec = [r for r in m["runs"] if "energy_first9" in r]
     rec = [r for r in m["runs"] if "noise_psnr_db" in r]
-    assert [r["scene"] for r in spec] == list(sc.SCENES)
+    assert [r["scene"] for r in spec] == list(SCULPTURE_SCENES)
     assert len(rec) == 4 * len(levels) * 2
     for r in spec:
         assert {"energy_first9", "effective_rank", "condition_number", "light_per_pixel"} <= set(r)

@@ -38,9 +38,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from moonshine.grids import HealpixGrid, LatLonGrid, coarsen
-from moonshine.transport import SCULPTURE_SCENES
-
-SCENES = SCULPTURE_SCENES
 
 
 @dataclass(frozen=True)
