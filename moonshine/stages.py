@@ -262,8 +262,14 @@ def _split(ne, k, n_bands):
 
 def solve_steps(rec, n_bands):
     """Progress steps of one :func:`solve` on ``n_bands`` bands: the Gaussian posterior,
-    then (sparse prior) ``max_iter`` IRLS iterations, per band."""
-    return n_bands * (1 + (rec.max_iter if rec.prior == "sparse" else 0))
+    then (sparse prior) the discrepancy rule's strength search if it applies and
+    ``max_iter`` IRLS iterations, per band."""
+    from .inference.sparse import search_steps
+
+    if rec.prior != "sparse":
+        return n_bands
+    search = rec.strength == "auto" and rec.sparse_auto == "discrepancy"
+    return n_bands * (1 + (search_steps() if search else 0) + rec.max_iter)
 
 
 def gaussian(ne, Q, strength, std=True):

@@ -124,10 +124,15 @@ def test_an_output_dir_holding_other_files_is_refused_before_any_work(tmp_path):
     assert not list((tmp_path / "cache").glob("*/*.h5"))
 
 
-def test_every_progress_bar_ends_at_its_total(tmp_path, monkeypatch):
+@pytest.mark.parametrize("sparse_auto", ["matched", "discrepancy"])
+def test_every_progress_bar_ends_at_its_total(tmp_path, monkeypatch, sparse_auto):
     """Each stage's bar counts to exactly its total (the reconstruction's in Gaussian and
-    IRLS steps, converged bands counting the iterations they did not need)."""
+    IRLS steps, converged bands counting the iterations they did not need, and the
+    discrepancy rule's strength search counting the trials it did not need)."""
+    import yaml
+
     from moonshine import config, pipeline
+    from moonshine.inference.sparse import search_steps
 
     bars = []
 
@@ -142,12 +147,17 @@ def test_every_progress_bar_ends_at_its_total(tmp_path, monkeypatch):
         def close(self):
             pass
 
+    exp = yaml.safe_load(CONFIG.read_text())
+    exp["reconstruction"]["sparse_auto"] = sparse_auto
+    cfg = tmp_path / "ci-small.yaml"
+    cfg.write_text(yaml.safe_dump(exp))
     monkeypatch.chdir(tmp_path)  # the report publishes to ./results
-    pipeline.run(config.load(CONFIG), tmp_path / "cache", progress=Bar)
+    pipeline.run(config.load(cfg), tmp_path / "cache", progress=Bar)
     assert {b.desc for b in bars} >= {"ephemeris", "transfer", "reconstruct", "report"}
     assert [(b.desc, b.n) for b in bars] == [(b.desc, b.total) for b in bars]
     (rec,) = [b for b in bars if b.desc == "reconstruct"]
-    assert rec.total == 1 + 30  # one band: the Gaussian step, then max_iter IRLS steps
+    # One band: the Gaussian step, the search if any, then max_iter IRLS steps.
+    assert rec.total == 1 + (search_steps() if sparse_auto == "discrepancy" else 0) + 30
 
 
 def test_second_run_is_all_cache_hits(ci_run):

@@ -12,6 +12,7 @@ from moonshine.inference import (
     row_chunks,
     sparse_map,
 )
+from moonshine.inference.sparse import MAX_BRACKET, MAX_ROOT_STEPS, search_steps
 from moonshine.metrics import psnr_db
 
 
@@ -131,6 +132,19 @@ def test_auto_sparse_beats_gaussian_on_piecewise_constant_map():
     # Morozov: the auto strength leaves chi2 / sigma^2 = n_obs (to the root tolerance).
     assert abs(ne.chi2(s.x)[0] / sigma**2 / ne.n_obs - 1) < 0.02
     assert psnr_db(s.x, x) > psnr_db(g.mean, x) + 1.0
+
+
+def test_progress_counts_the_discrepancy_search():
+    """The bar's total is known before the search: each band reports exactly
+    search_steps() + max_iter steps, however many trials its root search takes."""
+    ne, D, w, x, sigma, g = piecewise_constant_scene()
+    steps = []
+    s = sparse_map(ne, D, w, "auto", gaussian=g, max_iter=50, progress=steps.append)
+    assert len(s.search[0]) < 1 + MAX_BRACKET + MAX_ROOT_STEPS  # the search did stop early
+    assert sum(steps) == search_steps() + 50
+    steps.clear()
+    sparse_map(ne, D, w, 1e-3, gaussian=g, max_iter=50, progress=steps.append)
+    assert sum(steps) == 50
 
 
 @pytest.mark.slow

@@ -81,7 +81,7 @@ import scipy.sparse.linalg as spl
 from ..executor import LocalExecutor
 from .gaussian import DEFAULT_RIDGE, GaussianPosterior, NormalEquations, _as_bands
 from .priors import DEFAULT_EXPONENT, gaussian_precision, irls_weights
-from .sparse import DEFAULT_EPS_REL, SparseMAP, _BandIRLS, _ridge, band_maps
+from .sparse import DEFAULT_EPS_REL, DEFAULT_SEARCH_ITER, SparseMAP, _BandIRLS, _ridge, band_maps
 
 #: Memory budget of the normal-equation path, bytes (one n_pix x n_pix float64 matrix).
 DEFAULT_MEMORY_BUDGET = 4e9
@@ -881,9 +881,10 @@ class CGSparseMAP(SparseMAP):
 
 def sparse_map_cg(ne, D, w, strength="auto", *, p=DEFAULT_EXPONENT, eps=None,
                   eps_rel=DEFAULT_EPS_REL, gaussian=None, gaussian_strength="auto",
-                  ridge=DEFAULT_RIDGE, tol=1e-6, max_iter=100, search_iter=10,
-                  auto_rule="discrepancy", rank=DEFAULT_RANK, rtol=1e-8,
-                  maxiter=DEFAULT_MAXITER, seed=0, progress=None):
+                  ridge=DEFAULT_RIDGE, tol=1e-6, max_iter=100,
+                  search_iter=DEFAULT_SEARCH_ITER, auto_rule="discrepancy",
+                  rank=DEFAULT_RANK, rtol=1e-8, maxiter=DEFAULT_MAXITER, seed=0,
+                  progress=None):
     """:func:`.sparse.sparse_map` on :class:`StreamedNormalEquations` (same arguments and
     result, plus ``rank``, ``rtol``, ``maxiter`` of the inner CG solves)."""
     Q = gaussian_precision(D, w)

@@ -49,6 +49,9 @@ from .gaussian import (
 from .priors import DEFAULT_EXPONENT, gaussian_precision, irls_weights, sparse_penalty
 
 DEFAULT_EPS_REL = 1e-3
+DEFAULT_SEARCH_ITER = 10  # IRLS steps per trial strength of the discrepancy search
+MAX_BRACKET = 8  # x4 steps in beta while bracketing the discrepancy root
+MAX_ROOT_STEPS = 20  # brentq iterations; xtol 0.1 over a log(4)-wide bracket needs < 10
 
 
 @dataclass
@@ -182,43 +185,57 @@ class _BandIRLS:
         return x, np.array(J), max_iter, False
 
 
-def discrepancy_beta(irls, x0, beta0, target, search_iter=10, max_bracket=8, xtol=0.1):
+def search_steps(search_iter=DEFAULT_SEARCH_ITER):
+    """IRLS steps :func:`discrepancy_beta` reports to ``progress``: its most trials
+    (the start, ``MAX_BRACKET`` bracketing and ``MAX_ROOT_STEPS`` root steps) each of
+    ``search_iter`` steps."""
+    return search_iter * (1 + MAX_BRACKET + MAX_ROOT_STEPS)
+
+
+def discrepancy_beta(irls, x0, beta0, target, search_iter=DEFAULT_SEARCH_ITER, xtol=0.1,
+                     progress=None):
     """``beta`` with ``chi2 / sigma**2 = target`` (Morozov), or None if not bracketed.
 
     Root search in ``log beta`` (``brentq``, tolerance ``xtol`` in ``log beta``);
     each trial runs ``search_iter`` IRLS steps from the solution of the nearest
-    trial so far.  Returns ``(beta or None, [(beta, misfit), ...], x)``, ``x`` the
-    solution of the trial nearest the root (a warm start for the final run).
+    trial so far.  ``progress(n)`` is told of each step, and of the steps left of
+    :func:`search_steps` at the end.  Returns ``(beta or None, [(beta, misfit), ...],
+    x)``, ``x`` the solution of the trial nearest the root (a warm start for the final
+    run).
     """
+    tick = progress or (lambda n=1: None)
     tried = {}  # log beta -> (x, misfit)
 
     def f(t):
         if t not in tried:
             start = x0 if not tried else tried[min(tried, key=lambda s: abs(s - t))][0]
-            x, *_ = irls.run(start, np.exp(t), 0.0, search_iter)
+            x, *_ = irls.run(start, np.exp(t), 0.0, search_iter, tick)
             tried[t] = (x, irls.misfit(x))
         return tried[t][1] / target - 1.0
+
+    def done():
+        tick(search_steps(search_iter) - search_iter * len(tried))
+        return sorted((np.exp(s), m) for s, (_, m) in tried.items())
 
     t0 = np.log(beta0)
     f0 = f(t0)
     step = np.log(4.0) * (1.0 if f0 < 0 else -1.0)  # misfit grows with beta
     t1 = t0
-    for _ in range(max_bracket):
+    for _ in range(MAX_BRACKET):
         t1 = t1 + step
         if np.sign(f(t1)) != np.sign(f0):
             break
         t0 = t1
     else:
-        return None, sorted((np.exp(t), m) for t, (_, m) in tried.items()), x0
-    t = brentq(f, min(t0, t1), max(t0, t1), xtol=xtol)
-    history = sorted((np.exp(s), m) for s, (_, m) in tried.items())
+        return None, done(), x0
+    t = brentq(f, min(t0, t1), max(t0, t1), xtol=xtol, maxiter=MAX_ROOT_STEPS, disp=False)
     nearest = tried[min(tried, key=lambda s: abs(s - t))][0]
-    return float(np.exp(t)), history, nearest
+    return float(np.exp(t)), done(), nearest
 
 
 def sparse_map(ne, D, w, strength="auto", *, p=DEFAULT_EXPONENT, eps=None,
                eps_rel=DEFAULT_EPS_REL, gaussian=None, gaussian_strength="auto",
-               ridge=DEFAULT_RIDGE, tol=1e-6, max_iter=100, search_iter=10,
+               ridge=DEFAULT_RIDGE, tol=1e-6, max_iter=100, search_iter=DEFAULT_SEARCH_ITER,
                auto_rule="discrepancy", progress=None):
     """MAP map under the sparse prior ``sum w |D x|^p`` by MM-IRLS (module docstring).
 
@@ -234,7 +251,8 @@ def sparse_map(ne, D, w, strength="auto", *, p=DEFAULT_EXPONENT, eps=None,
     (else computed with ``gaussian_strength``); ``tol``: stop when the objective
     decreases by less than ``tol * |J|`` in one iteration (``tol < 0``: always run
     ``max_iter`` iterations); ``max_iter``: cap; ``progress(n)``: told of
-    ``max_iter`` steps per band (:meth:`_BandIRLS.run`).
+    ``max_iter`` steps per band (:meth:`_BandIRLS.run`), after the
+    :func:`search_steps` of the discrepancy rule's search.
     Returns :class:`SparseMAP`.
     """
     Q = gaussian_precision(D, w)
@@ -276,7 +294,7 @@ def band_maps(ne, D, w, Q, strength, p, eps, eps_rel, gaussian, tol, max_iter, s
             beta = matched_strength(D, w, x0[b], gaussian.alpha, p, eps[b])
             if auto_rule == "discrepancy":
                 found, history, start = discrepancy_beta(irls, x0[b], beta, ne.n_obs,
-                                                         search_iter)
+                                                         search_iter, progress=progress)
                 if found is None:
                     warnings.warn(f"band {b}: no sparse strength reaches chi2 = n_obs; "
                                   "using the Gaussian-matched strength", stacklevel=3)
