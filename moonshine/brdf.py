@@ -65,6 +65,18 @@ def minnaert(cos_i, cos_e, cos_g=None, k=MINNAERT_K_MARS):
     return np.where(ok, 0.5 * prod ** (k - 1.0), 0.0)
 
 
+def minnaert_geometric_albedo(k=MINNAERT_K_MARS):
+    """Geometric albedo of a uniform sphere of unit albedo under :func:`minnaert`.
+
+    At zero phase ``cos_i = cos_e = mu`` and the radiance is ``0.5 F mu^(2k - 1)``; the
+    disk sends ``2 pi 0.5 F integral_0^1 mu^(2k) dmu (R/d)^2`` (``dOmega = 2 pi dmu``), a
+    white Lambert disk ``F (R/d)^2``: ``p = pi / (2k + 1)``, 1.29 for Mars's ``k``.  So an
+    albedo under the paper's constant 0.5 is not a Lambert albedo (``p = 2/3`` of it):
+    Mars's ``p_V`` of 0.16 needs a mean albedo of 0.124.
+    """
+    return np.pi / (2.0 * k + 1.0)
+
+
 # --- Branch-free elementary functions for compiled kernels ------------------------------
 # numba calls libm for exp, log and atan one value at a time (~10-20 ns each): LLVM has no
 # vector versions of them without Intel's SVML, which the pip builds of llvmlite lack.

@@ -74,14 +74,18 @@ MOON_ALBEDO_RANGE = (0.07, 0.20)  # maria to bright highlands, normal albedo
 
 #: Photometric bands of the 1963-65 Mars measurements (the paper's Sec. 4.2, refs
 #: [8, 9]: 10 narrow bands from 315 nm to 1.06 um, and Johnson U, B, V).  Name ->
-#: (nominal centre nm, assumed mean albedo of Mars, assumed bright/dark contrast
+#: (nominal centre nm, assumed geometric albedo of Mars, assumed bright/dark contrast
 #: relative to the visible map).  The narrow-band centres are nominal (ASSUMED: the
 #: exact filter list of Irvine et al. 1968 was not available to check; the paper names
-#: its 730 nm filter).  The mean albedos follow the red spectrum of Mars, rising from
-#: ~0.05 in the near UV to ~0.3 in the near IR with V ~0.16 (geometric albedo
-#: 0.15-0.17 in V, VALIDATION.md); the contrast between bright and dark areas fades
-#: towards the blue and UV (where Mars's surface markings are hard to see) and is full
-#: from ~600 nm on.  Both columns are ASSUMED values of that shape, not measurements.
+#: its 730 nm filter).  The geometric albedos follow the red spectrum of Mars, rising
+#: from ~0.05 in the near UV to ~0.3 in the near IR with V 0.16 (0.15-0.17,
+#: VALIDATION.md); a band's map has the mean albedo that gives the paper's Minnaert
+#: sphere (k = 0.72) that geometric albedo (:func:`mars_band_albedo`; V: 0.124), so
+#: simulated magnitudes are Mars's.  The gray map keeps the 0.08-0.32 of VALIDATION.md
+#: (under the paper's Minnaert a disk of p = 0.27): no magnitude is made from it.  The
+#: contrast between bright and dark areas fades towards the blue and UV (where Mars's
+#: surface markings are hard to see) and is full from ~600 nm on.  Both columns are
+#: ASSUMED values of that shape, not measurements.
 MARS_BAND_TABLE = {
     "315nm": (315.0, 0.050, 0.20),
     "359nm": (359.0, 0.055, 0.25),
@@ -253,11 +257,15 @@ def _gray_mean_mars():
 def mars_band_albedo(gray, bands, gray_mean=None):
     """Albedo in the 1963-65 photometric bands ``(n_bands, ...)`` from a gray Mars map.
 
-    ``a_b = m_b * (1 + k_b * (gray / gray_mean - 1))``: the band's assumed mean albedo
-    ``m_b`` with the map's relative contrast scaled by ``k_b`` (``MARS_BAND_TABLE``).
+    ``a_b = m_b * (1 + k_b * (gray / gray_mean - 1))``: the band's mean albedo ``m_b``
+    with the map's relative contrast scaled by ``k_b`` (``MARS_BAND_TABLE``).  ``m_b =
+    p_b (2k + 1) / pi``, the albedo of a uniform Minnaert sphere (``k = 0.72``) of the
+    band's geometric albedo ``p_b`` (:func:`moonshine.brdf.minnaert_geometric_albedo`).
     ``gray_mean`` defaults to the global mean of the full-resolution map (0.21), so the
     result is affine in ``gray`` and commutes with cell averaging.
     """
+    from .brdf import MINNAERT_K_MARS, minnaert_geometric_albedo  # numba: only if needed
+
     if gray_mean is None:
         gray_mean = _gray_mean_mars()
     gray = np.asarray(gray, dtype=np.float64)
@@ -266,7 +274,8 @@ def mars_band_albedo(gray, bands, gray_mean=None):
         if b not in MARS_BAND_TABLE:
             raise DataError(f"band {b!r} is not a Mars photometric band: "
                             f"{', '.join(MARS_BANDS)}")
-        _, mean, contrast = MARS_BAND_TABLE[b]
+        _, p, contrast = MARS_BAND_TABLE[b]
+        mean = p / minnaert_geometric_albedo(MINNAERT_K_MARS)
         out.append(mean * (1.0 + contrast * (gray / gray_mean - 1.0)))
     return np.stack(out)
 

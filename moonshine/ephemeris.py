@@ -36,8 +36,9 @@ SITES = {
     "boston": (42.3601, -71.0589, 0.0),
     # Boyden Observatory, Bloemfontein, South Africa.
     "boyden": (-29.0389, 26.4056, 1387.0),
-    # Le Houga Observatory (Pic du Midi's observing station), Gers, France.
-    "le-houga": (43.7500, -0.0333, 120.0),
+    # Le Houga Observatory (Pic du Midi's observing station), Gers, France: the village's
+    # 43 46' 34" N, 0 10' 46" W, 148 m (the station's own position was not found).
+    "le-houga": (43.7761, -0.1794, 148.0),
     "mauna-loa": (19.540, -155.573, 3397.0),
 }
 

@@ -23,7 +23,7 @@ def _target(exp):
     return exp.target.body
 
 
-@stage("ephemeris", "1", sections=("observer", "time"))
+@stage("ephemeris", "2", sections=("observer", "time"))
 def ephemeris_stage(ctx, out):
     exp = ctx.exp
     epoch, seconds = time_offsets(exp)

@@ -44,7 +44,7 @@ import numpy as np
 
 from . import ephemeris, photometry
 from . import stages as S
-from .pipeline import STAGES, Stage, stage
+from .pipeline import STAGES, Stage, extends, stage
 
 KIND = ("planet",)
 
@@ -115,7 +115,7 @@ def load_observations(exp):
     return phot
 
 
-@_planet_stage("ephemeris", "1", sections=("observer", "time", "observations", "scene.body",
+@_planet_stage("ephemeris", "2", sections=("observer", "time", "observations", "scene.body",
                                             "scene.bands"))
 def planet_ephemeris_stage(ctx, out):
     exp = ctx.exp
@@ -315,6 +315,12 @@ def entry_realizations(tr):
     """The realization of each transfer entry (0 for every entry of older files)."""
     return np.array([s.get("realization", 0) for s in json.loads(tr.attrs["samplings"])],
                     np.int64)
+
+
+# The generic scene; its version moves on with the Mars band albedos (now set by each
+# band's geometric albedo), so no planet scene cached before is reused.
+stage("scene", extends("scene", "1"), upstream=("ephemeris", "observability"),
+      sections=("grid", "scene"), kinds=KIND)(S.scene_stage)
 
 
 @stage("observe", "3", upstream=("ephemeris", "transfer", "scene"),

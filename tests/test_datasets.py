@@ -144,8 +144,12 @@ def test_mars_facts():
 
 
 def test_mars_photometric_bands():
-    """Mars is red: mean albedo rises from the UV to the near IR, V near the geometric
-    albedo 0.15-0.17 (VALIDATION.md); surface contrast is weak in the UV."""
+    """Mars is red: mean albedo rises from the UV to the near IR; a Minnaert sphere of the
+    V map's mean has the geometric albedo 0.15-0.17 (VALIDATION.md; Mars's V magnitude
+    is checked against Mallama & Hilton in test_planet_kind); surface contrast is weak in
+    the UV."""
+    from moonshine.brdf import minnaert_geometric_albedo
+
     grid = LatLonGrid(24, 12)
     bands = list(D.MARS_BANDS)
     assert len(bands) == 13 and {"U", "B", "V", "730nm"} <= set(bands)
@@ -154,7 +158,7 @@ def test_mars_photometric_bands():
     narrow = [b for b in bands if b.endswith("nm")]
     assert np.all(np.diff([mean[b] for b in narrow]) > 0)
     assert mean["U"] < mean["B"] < mean["V"]
-    assert 0.15 <= mean["V"] <= 0.17
+    assert 0.15 <= mean["V"] * minnaert_geometric_albedo(0.72) <= 0.17
     rel = {b: x[bands.index(b)].std() / mean[b] for b in ("315nm", "730nm")}
     assert rel["315nm"] < 0.5 * rel["730nm"]
     assert np.all(x > 0)

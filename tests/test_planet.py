@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy import integrate
 
-from moonshine.brdf import get_brdf
+from moonshine.brdf import get_brdf, minnaert_geometric_albedo
 from moonshine.grids import HealpixGrid, LatLonGrid
 from moonshine.transport.planet import AU_KM, SOLAR_FLUX_1AU, flux_scale, planet_matrix
 
@@ -222,6 +222,7 @@ def test_minnaert_zero_phase_closed_form(k):
     s = np.array([[0.3, -0.2, 0.9]])
     F = unit_matrix(s, s, LatLonGrid(75, 30), get_brdf("minnaert", k=k), supersample=4).sum()
     assert F == pytest.approx(math.pi / (2 * k + 1), rel=1e-4)  # measured 2e-5
+    assert minnaert_geometric_albedo(k) == pytest.approx(F, rel=1e-4)
 
 
 # --- Hapke Moon -------------------------------------------------------------------------
