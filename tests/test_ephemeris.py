@@ -78,6 +78,28 @@ def test_topocentric_altitudes_match_astropy(astropy_de421):
     assert np.max(np.abs(sun.alt.deg - out["sun_alt_deg"])) < 1e-3
 
 
+@pytest.mark.filterwarnings("ignore:Tried to get polar motions")
+@pytest.mark.parametrize("site", ["boyden", "le-houga"])
+def test_mars_altitudes_at_the_1963_65_sites_match_astropy(astropy_de421, site):
+    """Mars (light-time, aberration) from the sites of the 1963-65 photometry, against
+    astropy's AltAz at the same coordinates, 40 random instants of 1963-1965.  They agree
+    to 4.5": astropy has no polar motion before its IERS table (it warns and uses a
+    50-year mean) and the two take UT1 from different tables; 10" still catches a
+    flipped aberration (up to 41") or Mars placed without light-time (tens of ")."""
+    import astropy.units as u
+    from astropy.coordinates import AltAz, EarthLocation, get_body
+    from astropy.time import Time
+
+    rng = np.random.default_rng(7)
+    t_astropy = Time(2438030.5 + rng.uniform(0, 3 * 365, 40), format="jd", scale="utc")
+    lat, lon, h = E.SITES[site]
+    out = E.compute(E.timescale().from_astropy(t_astropy), (lat, lon, h), target="mars")
+    loc = EarthLocation.from_geodetic(lon * u.deg, lat * u.deg, h * u.m)
+    mars = get_body("mars", t_astropy, loc).transform_to(AltAz(obstime=t_astropy,
+                                                               location=loc))
+    assert np.max(np.abs(mars.alt.deg - out["target_alt_deg"])) < 10 / 3600
+
+
 def test_aberration_of_a_direction_across_the_motion_is_v_over_c():
     """Bradley's aberration: at right angles to the velocity a direction turns by
     arctan(v/c) toward it (20.49" for the Earth's 29.78 km/s); along it, not at all."""
