@@ -110,7 +110,8 @@ def _configure_logging(verbose):
 
 
 def _until(exp, until, command, default=None):
-    """The stage to stop after: ``--until`` if given (checked), else ``default``."""
+    """The stage to stop after: ``--until`` if given (checked, and not past ``default``),
+    else ``default``."""
     from .pipeline import CHAINS, chain
 
     names = CHAINS[exp.kind]
@@ -122,6 +123,9 @@ def _until(exp, until, command, default=None):
         chain(exp, until)  # checks --until before any work
     except ValueError as e:
         _fail(str(e))
+    if default is not None and names.index(until) > names.index(default):
+        _fail(f"--until {until}: {command} stops at or before {default}; use moonshine run "
+              f"--until {until}")
     return until
 
 
@@ -206,7 +210,7 @@ def _cache_dir(ctx, param, value):
     from pathlib import Path
 
     if not str(value).strip():
-        _fail("--cache-dir: '' must name a cache directory, e.g. .cache/moonshine")
+        _fail(f"--cache-dir: {value!r} must name a cache directory, e.g. .cache/moonshine")
     if Path(value).exists() and not Path(value).is_dir():
         _fail(f"--cache-dir: {value!r} is a file, not a cache directory")
     return value
@@ -218,7 +222,8 @@ def _cache_option():
 
 
 _common = [
-    click.argument("config", type=click.Path()),  # config.load checks it, in one line
+    # config.load checks the file, in one line (click's own check would print four).
+    click.argument("config", type=click.Path(readable=False)),
     _cache_option(),
     click.option("--force", is_flag=True, help="Recompute the stages even if cached."),
     click.option("--until", default=None, metavar="STAGE", help="Stop after this stage."),
@@ -237,7 +242,28 @@ def _with_common(fn):
 
 
 class _Group(click.Group):
-    """Ctrl-C or SIGTERM anywhere in a command (loading the config too) exits 130."""
+    """Ctrl-C or SIGTERM anywhere in a command (loading the config too) exits 130; a
+    usage error (an unknown option, a bad value) is one line, exit 2."""
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True,
+             **extra):
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, False, **extra)
+        try:
+            sys.exit(super().main(args, prog_name, complete_var, False, **extra))
+        except click.exceptions.NoArgsIsHelpError as e:  # no command: the help, as click
+            e.show()
+            sys.exit(e.exit_code)
+        except click.UsageError as e:
+            where = f" (see {e.ctx.command_path} --help)" if e.ctx else ""
+            click.echo(f"error: {e.format_message()}{where}", err=True)
+            sys.exit(e.exit_code)
+        except click.ClickException as e:
+            click.echo(f"error: {e.format_message()}", err=True)
+            sys.exit(e.exit_code)
+        except click.Abort:
+            click.echo("interrupted", err=True)
+            sys.exit(130)
 
     def invoke(self, ctx):
         try:
@@ -302,7 +328,7 @@ def _interrupted(signum, frame):
 
 
 @main.command()
-@click.argument("config", type=click.Path())
+@click.argument("config", type=click.Path(readable=False))
 def validate(config):
     """Check an experiment file and print what it will run."""
     from .pipeline import chain
@@ -337,7 +363,7 @@ def run_cmd(config, cache_dir, force, until, quiet, verbose, scheduler):
 
 
 @main.command()
-@click.argument("config", type=click.Path())
+@click.argument("config", type=click.Path(readable=False))
 @_cache_option()
 def stages(config, cache_dir):
     """Show the stage graph with the cache status and file of each stage."""
@@ -353,7 +379,7 @@ def stages(config, cache_dir):
 
 
 @main.command(name="plan")
-@click.argument("config", type=click.Path())
+@click.argument("config", type=click.Path(readable=False))
 @click.option("--budget", "-k", type=int, default=None, metavar="K",
               help="How many times (or nights) to choose [default: plan.budget].")
 @click.option("--nights", is_flag=True, default=None, help="Choose whole nights, not times.")
@@ -401,4 +427,4 @@ def table(results, runs):
 
 
 if __name__ == "__main__":
-    main()
+    main(prog_name="moonshine")

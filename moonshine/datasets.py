@@ -417,7 +417,11 @@ def read_h5_map(path, grid, bands=("gray",)):
         with h5py.File(path, "r") as f:
             if "x" not in f or not isinstance(f["x"], h5py.Dataset):
                 raise DataError(f"{path} has no dataset 'x' (shape (bands, n_pix) or (n_pix,))")
-            x = np.asarray(f["x"][()], dtype=np.float64)
+            try:
+                x = np.asarray(f["x"][()], dtype=np.float64)
+            except (TypeError, ValueError):
+                raise DataError(f"{path}: x holds {f['x'].dtype} values, not albedos "
+                                "(numbers in [0, 1])") from None
             names = f["x"].attrs.get("bands")
     except OSError as err:
         raise DataError(f"cannot read HDF5 file {path}: {err}") from None
@@ -428,6 +432,8 @@ def read_h5_map(path, grid, bands=("gray",)):
                         f"({grid.n_pix},) for grid {grid.describe()}")
     if not np.all(np.isfinite(x)):
         raise DataError(f"{path}: x holds {int(np.sum(~np.isfinite(x)))} non-finite values")
+    if x.min() < 0 or x.max() > 1:
+        raise DataError(f"{path}: x spans {x.min():g} to {x.max():g}; albedos lie in [0, 1]")
     if names is not None:
         names = [n.decode() if isinstance(n, bytes) else str(n) for n in np.atleast_1d(names)]
         if len(names) != x.shape[0]:

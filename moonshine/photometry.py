@@ -178,6 +178,11 @@ def _number(text):
     return float(t)
 
 
+#: Smallest relative uncertainty a row may state (120 dB): beyond it the whitened normal
+#: equations lose the prior to rounding.
+MIN_RELATIVE_UNCERTAINTY = 1e-6
+
+
 def _check_row(rec, bands):
     """``(values, None)`` for a usable row or ``(None, reason)`` for a bad one."""
     try:
@@ -214,16 +219,22 @@ def _check_row(rec, bands):
         shown = rec.get("uncertainty", "").strip()
         return None, "uncertainty is required for a measured value" + (
             f" ({shown!r} reads as missing)" if shown else "")
+    if not has_value:
+        # A gap.  A magnitude uncertainty is still a relative uncertainty (for simulated
+        # twins); a flux uncertainty without its flux is not.
+        rel = MAG_TO_REL * unc if unc is not None and "magnitude" in rec else math.nan
+        return (when, site, band, math.nan, math.nan, rel), None
     if mag is not None:
         f = float(magnitude_to_flux(mag, band))
-        return (when, site, band, f, MAG_TO_REL * f * unc, MAG_TO_REL * unc), None
-    if flux is not None:
+        sigma, rel = MAG_TO_REL * f * unc, MAG_TO_REL * unc
+    else:
+        f, sigma = flux, unc
         rel = unc / flux if flux > 0 else math.nan
-        return (when, site, band, flux, unc, rel), None
-    # Missing value: a gap.  A magnitude uncertainty is still a relative uncertainty
-    # (for simulated twins); a flux uncertainty without its flux is not.
-    rel = MAG_TO_REL * unc if unc is not None and "magnitude" in rec else math.nan
-    return (when, site, band, math.nan, math.nan, rel), None
+    if rel < MIN_RELATIVE_UNCERTAINTY:  # a zero flux (nan) passes
+        return None, (f"uncertainty {unc:g} is below {MIN_RELATIVE_UNCERTAINTY:g} of the "
+                      "value (1 ppm): more precise than photometry, and than the solver "
+                      "can use")
+    return (when, site, band, f, sigma, rel), None
 
 
 def read_photometry(path, bands, strict=False, span=None):

@@ -276,12 +276,13 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
     from .pipeline import CHAINS, plan_dir, run, silent
     from .stages_planet import evenly_spread
 
-    if "scene" not in CHAINS[exp.kind]:  # the plan scores candidate times' transfer rows
+    # The plan scores candidate times' transfer rows; a rim's rows are one instant's points.
+    if "scene" not in CHAINS[exp.kind] or exp.kind == "rim":
         raise ValueError(f"plan does not apply to kind {exp.kind} (its stages: "
                          f"{', '.join(CHAINS[exp.kind])}): it chooses observing times; use "
                          "moonshine run")
     cfg = exp.plan or Plan()
-    S.check_replaceable(plan_dir(exp), exp.name)  # before the work, not after
+    S.check_replaceable(plan_dir(exp), exp.name, cache_dir)  # before the work, not after
     budget = budget if budget is not None else cfg.budget
     if budget is None:
         raise ValueError("give --budget K (or plan: {budget: K} in the config)")

@@ -945,15 +945,23 @@ RESULT_ENTRIES = frozenset({
     "plan.md", "schedule.csv", "x_hat.fits", "x_std.fits", "x_true.fits"})
 
 
-def check_replaceable(folder, experiment):
+def check_replaceable(folder, experiment, cache_dir=None):
     """Refuse to replace ``folder`` unless it is absent, empty or a results folder (its
-    ``metrics.json`` and nothing but :data:`RESULT_ENTRIES`) of the same ``experiment``
-    name: publishing swaps the whole folder, and must never delete a user's files or
-    another experiment's result."""
+    ``metrics.json`` and nothing but :data:`RESULT_ENTRIES`, PNGs in ``figures``) of the
+    same ``experiment`` name, outside ``cache_dir``: publishing swaps the whole folder,
+    and must never delete a user's files, another experiment's result or the cache."""
     import os
     from pathlib import Path
 
     folder = Path(folder)
+    if folder.is_symlink() and not folder.exists():
+        raise ValueError(f"output.dir: {folder} is a broken symbolic link; give a new or "
+                         "empty folder")
+    if cache_dir is not None:
+        here, cache = folder.resolve(), Path(cache_dir).resolve()
+        if here == cache or cache in here.parents or here in cache.parents:
+            raise ValueError(f"output.dir: {folder} overlaps the cache folder {cache_dir}; "
+                             "give a folder outside it")
     base = folder.parent
     while not base.exists() and base != base.parent:
         base = base.parent
@@ -970,6 +978,9 @@ def check_replaceable(folder, experiment):
         raise ValueError(f"output.dir: {folder} exists and is not a moonshine results folder "
                          "(no metrics.json); give a new or empty folder")
     foreign = sorted(names - RESULT_ENTRIES)
+    if (folder / "figures").is_dir():  # figures are PNGs, named per band and run
+        foreign += sorted(f"figures/{p.name}" for p in (folder / "figures").iterdir()
+                          if p.suffix != ".png" or not p.is_file())
     if foreign:
         shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
         raise ValueError(f"output.dir: {folder} holds files a result does not ({shown}), "

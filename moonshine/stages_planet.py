@@ -97,10 +97,7 @@ def load_observations(exp):
     from .config import parse_utc
     from .scene import band_names
 
-    t = exp.time
-    if t.start is None:
-        raise ValueError("with observations.file, give time: {start, stop, step}: the window "
-                         "of file rows to use (time.at and time.times_file do not apply)")
+    t = exp.time  # {start, stop, step} (config.Experiment checks)
     phot = photometry.read_photometry(
         observations_path(exp), band_names(exp.scene.body), strict=exp.observations.strict,
         span=(parse_utc(t.start), parse_utc(t.stop)))

@@ -56,6 +56,31 @@ def test_command_that_does_not_apply_to_the_kind(args, command, tmp_path):
     assert "moonshine run" in line
 
 
+def test_simulate_stops_at_the_observations(tmp_path):
+    r = run_cli("simulate", CI, "--until", "report", "--cache-dir", tmp_path / "c",
+                cwd=tmp_path)
+    line = _one_line_error(r)
+    assert "--until report: simulate stops at or before observe" in line
+    assert not (tmp_path / "c").exists() and not (tmp_path / "results").exists()
+
+
+def test_plan_does_not_apply_to_a_rim(tmp_path):
+    r = run_cli("plan", ROOT / "configs" / "earth-rim-0.4.yaml", "-k", "5", "--cache-dir",
+                tmp_path / "c", cwd=tmp_path)
+    assert "plan does not apply to kind rim" in _one_line_error(r)
+
+
+@pytest.mark.parametrize("args, needle", [
+    (("validate", "--bogus", "x"), "No such option '--bogus'. (see moonshine validate --help)"),
+    (("plan", str(CI), "-k", "abc"), "'abc' is not a valid integer. (see moonshine plan"),
+    (("run",), "Missing argument 'CONFIG'. (see moonshine run --help)"),
+    (("nosuch",), "No such command 'nosuch'."),
+])
+def test_usage_errors_are_one_line(args, needle, tmp_path):
+    line = _one_line_error(run_cli(*args, cwd=tmp_path))
+    assert needle in line and "Usage:" not in line
+
+
 def test_given_until_is_named(tmp_path):
     r = run_cli("run", SCULPTURE, "--until", "observe", "--cache-dir", tmp_path / "c",
                 cwd=tmp_path)

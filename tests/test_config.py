@@ -106,6 +106,45 @@ BAD = [
     ("boolean brdf parameter", lambda d: d.update(scene={"brdf": {"model": "minnaert",
                                                                    "params": {"k": True}}}),
      "scene.brdf.params.k"),
+    # Settings that used to pass validate and fail (or crash) in the run.
+    ("a billion instants", lambda d: d["time"].update(step="0.001s"),
+     "time: step 0.001s from 2010-02-20T00:00:00Z to 2010-02-21T00:00:00Z gives 86,400,000 "
+     "instants, more than 10,000,000"),
+    ("rim over a span", lambda d: d.update(kind="rim", target={"sample_points": {
+        "lines": 3, "points": 3, "resolution_arcsec": 0.4}}), "a rim experiment is a single "
+     "shot; give time: {at: <UTC>}"),
+    ("huge sigma_t", lambda d: d.update(scene={"clouds": {}}, reconstruction={
+        "marginalize": {"sigma_t": 1e300}}), "reconstruction.marginalize.sigma_t: 1e+300"),
+    ("healpix supersample 3", lambda d: d.update(grid={"kind": "healpix", "nside": 2,
+                                                       "supersample": 3}),
+     "grid: supersample 3: a healpix grid splits its pixels in four"),
+    ("clouds 10 km", lambda d: d.update(scene={"clouds": {"length_km": 10}}),
+     "scene.clouds.length_km: 10 must be >= 25"),
+    ("clouds on Mars", lambda d: d.update(
+        kind="planet", target={"body": "mars"}, scene={
+            "body": "mars", "brdf": {"model": "minnaert"}, "truth": {"uniform": 0.25},
+            "clouds": {}}), "scene.clouds (nightly clouds over a campaign) is for kind: "
+     "earthshine"),
+    ("photometry file at one instant", lambda d: d.update(
+        kind="planet", target={"body": "mars"}, observations={"file": "nothere.csv"},
+        time={"at": "2010-02-20T00:00:00Z"},
+        scene={"body": "mars", "brdf": {"model": "minnaert"}, "truth": {"uniform": 0.25}}),
+     "with observations.file, give time: {start, stop, step}"),
+    ("earthshine of Mars", lambda d: d.update(scene={"body": "mars"}),
+     "scene.body mars: the earthshine kind images the Earth"),
+    ("the Earth map on Mars", lambda d: d.update(
+        kind="planet", target={"body": "mars"}, scene={"brdf": {"model": "minnaert"}}),
+     "scene.body earth: the planet kind maps its target, target.body mars"),
+    ("a black truth", lambda d: d.update(scene={"truth": {"uniform": 0}}),
+     "scene.truth.uniform: 0 must be > 0"),
+    ("a planet inside its star", lambda d: d.update(
+        kind="planet", target={"body": "earth", "spin": {"period_h": 24},
+                               "orbit": {"period_days": 365, "semi_major_axis_au": 1e-9,
+                                         "periastron_time": "2010-01-01T00:00:00Z"}}),
+     "passes inside its star (radius 0.00465 AU)"),
+    ("a bad site in a network", lambda d: d.update(observer=[{"site": "boston"},
+                                                            {"site": "paris"}]),
+     "observer[1].site: 'paris' must be 'boston'"),
 ]
 
 
@@ -190,6 +229,16 @@ j: 7
                                           "315nm"]
     assert (data["h"], data["i"], data["j"]) == (-2000.0, 1.5, 7)
     assert isinstance(data["j"], int)
+
+
+@pytest.mark.parametrize("text", ["n_lon: 030", "max_sun_altitude_deg: -8:30", "x: 1:30:00",
+                                  "x: 00"])
+def test_yaml_1_1_octal_and_base_60_numbers_are_refused(text):
+    """YAML 1.1 reads 030 as 24 and -8:30 as -510; YAML 1.2 and a reader do not."""
+    with pytest.raises(yaml.YAMLError, match="is not a plain number .*write 30, 0.5 or -8.5"):
+        config.read_yaml(text)
+    assert config.read_yaml("a: 0\nb: 0.5\nc: 1_000\nd: -0.0") == {"a": 0, "b": 0.5,
+                                                                   "c": 1000, "d": -0.0}
 
 
 def test_merge_keys_may_be_overridden():
@@ -303,11 +352,12 @@ def test_sculpture_section_refuses_unknown_fields():
     ({"coded": 5}, "sculpture.coded: 5 must be a mapping"),
     ({"sphere": {"camera_nside": 6}}, "sculpture.sphere.camera_nside: 6 must be a power of two"),
     ({"coded": {"supersample": 3}}, "sculpture.coded.supersample"),
-    ({"strength": "big"}, "sculpture.strength: 'big' must be 'auto' or a positive number"),
+    ({"strength": "big"}, "sculpture.strength: 'big' must be 'auto' or a number in (0, 1e+06]"),
+    ({"strength": 1e300}, "sculpture.strength: 1e+300 must be 'auto' or a number in (0, 1e+06]"),
     ({"coded": {"open_fraction": float("nan")}},
      "sculpture.coded.open_fraction: nan must be a finite number"),
     ({"grid": {"nside": float("inf")}}, "sculpture.grid.nside: inf must be a finite whole number"),
-    ({"albedo": 0}, "sculpture.albedo: 0 must be > 0"),
+    ({"albedo": 0}, "sculpture.albedo: 0 must be >= 0.001"),
     ({"scene_seed": 1e30}, "sculpture.scene_seed: 1e+30 is too large for a whole number"),
     # A number too large for a float is refused, not an OverflowError, and shown short.
     ({"strength": 10**400}, "sculpture.strength: 1000000"),
@@ -335,7 +385,7 @@ def test_sculpture_section_refuses_values_the_run_cannot_use(section, message):
      "observer.lat_deg: nan must be a finite number"),
     # BRDF parameters are checked on load (names and physical ranges), not in the run.
     ({"target": {"brdf": {"model": "hapke", "params": {"w": 5.0}}}},
-     "target.brdf: params.w: 5.0 must be from 0 to 1"),
+     "target.brdf: params.w: 5.0 must be from 1e-06 to 1"),
     ({"scene": {"brdf": {"model": "lambert", "params": {"nonsense": 1.0}}}},
      "scene.brdf: params: 'nonsense' is not a parameter of lambert (it takes none)"),
     ({"target": {"brdf": {"model": "lambert"}}}, "target.brdf.model: hapke"),
@@ -384,6 +434,14 @@ def test_times_file_is_read_in_order(tmp_path):
     with pytest.raises(config.ConfigError, match=r"times.csv:3: .* not after the time on "
                                                  r"line 2; list the times in increasing"):
         config.time_offsets(config.load(tmp_path / "exp.yaml"))
+
+
+def test_a_times_file_that_is_not_text_is_refused_on_load(tmp_path):
+    cfg = tmp_path / "exp.yaml"
+    cfg.write_text(yaml.safe_dump({**GOOD, "time": {"times_file": "times.bin"}}))
+    (tmp_path / "times.bin").write_bytes(b"\xff\xfe\x00\x81 not text")
+    line = _assert_refused(tmp_path, cfg, "time.times_file")
+    assert "times.bin: cannot read" in line and "UTC times, one per line" in line
 
 
 def test_brdf_parameter_table_matches_the_models():

@@ -206,6 +206,9 @@ def test_h5_file(tmp_path):
     ("shape", r"shape \(18,\)|shape \(2, 5\)"),
     ("nan", "non-finite"),
     ("nox", "no dataset 'x'"),
+    ("text", "x holds |S1 values, not albedos"),
+    ("negative", "x spans -5 to -5; albedos lie in"),
+    ("fifty", "x spans 50 to 50; albedos lie in"),
 ])
 def test_h5_errors_name_the_file(tmp_path, content, match):
     grid = LatLonGrid(6, 3)
@@ -215,6 +218,10 @@ def test_h5_errors_name_the_file(tmp_path, content, match):
             f["x"] = np.zeros((2, 5))
         elif content == "nan":
             f["x"] = np.full(18, np.nan)
+        elif content == "text":
+            f["x"] = np.array([b"a"] * 18)
+        elif content in ("negative", "fifty"):
+            f["x"] = np.full(18, -5.0 if content == "negative" else 50.0)
         else:
             f["y"] = np.zeros(18)
     with pytest.raises(D.DataError, match=match) as err:

@@ -56,6 +56,8 @@ BAD_CASES = [  # (row, expected reason fragment)
     ("1963-02-04T21:30:00Z,le-houga,U,-1.35,,0", "uncertainty 0 must be > 0"),
     ("1963-02-04T21:30:00Z,le-houga,730nm,-1.35,,-0.01", "uncertainty -0.01 must be > 0"),
     ("1963-02-04T21:30:00Z,le-houga,607nm,-1.35,,", "uncertainty is required"),
+    ("1963-02-04T21:30:00Z,le-houga,V,-1.35,,1e-12", "uncertainty 1e-12 is below 1e-06 of the"),
+    ("1963-02-04T21:30:00Z,le-houga,B,,2e-11,1e-20", "uncertainty 1e-20 is below 1e-06 of the"),
     ("1963-02-04T21:30:00Z,le-houga,552nm,abc,,0.01", "magnitude 'abc' is not a number"),
     ("1963-02-04T21:30:00Z,le-houga,501nm,-1.3,2e-11,0.01", "magnitude or flux, not both"),
     ("1963-02-04T21:30:00Z,le-houga,457nm,-1.3,0.01", "expected 6 fields, got 5"),
@@ -69,7 +71,7 @@ def bad_file(tmp_path):
              GOOD.replace("-1.350,", "-1.350,"),  # line 5
              "1963-02-04T21:30:00Z,le-houga,315nm,,,",  # line 6: a gap, not an error
              "1963-02-05T21:30:00Z,le-houga,V,,1.0e-10,1e-12"]  # line 7: a flux row
-    lines += [row for row, _ in BAD_CASES]  # lines 8..19
+    lines += [row for row, _ in BAD_CASES]  # lines 8 on
     return write(tmp_path, lines), {8 + i: why for i, (_, why) in enumerate(BAD_CASES)}
 
 
@@ -83,17 +85,18 @@ def test_bad_rows_are_reported_with_their_line_numbers(tmp_path):
     assert list(phot.line) == [4, 5, 6, 7]
     assert list(phot.observatory) == ["boyden", "le-houga", "le-houga", "le-houga"]
     s = phot.summary()
-    assert (s["n_rows"], s["n_measured"], s["n_missing"], s["n_bad"]) == (16, 3, 1, 12)
+    n = len(BAD_CASES)
+    assert (s["n_rows"], s["n_measured"], s["n_missing"], s["n_bad"]) == (4 + n, 3, 1, n)
     assert phot.messages(1) == [f"{path}:8: {got[8]}"]
 
 
 def test_strict_refuses_the_file_naming_the_lines(tmp_path):
     path, expected = bad_file(tmp_path)
-    with pytest.raises(P.PhotometryError, match="12 bad row") as info:
+    with pytest.raises(P.PhotometryError, match=f"{len(expected)} bad row") as info:
         P.read_photometry(path, MARS_BANDS, strict=True)
     for line in sorted(expected)[:10]:
         assert f"line {line}:" in str(info.value)
-    assert "and 2 more" in str(info.value)
+    assert f"and {len(expected) - 10} more" in str(info.value)
 
 
 def test_values_become_relative_fluxes(tmp_path):

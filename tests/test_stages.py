@@ -117,6 +117,28 @@ def test_a_results_folder_with_a_users_files_is_not_replaced(tmp_path):
         check_replaceable(folder / "notes.txt" / "sub", "t")
 
 
+def test_a_results_folder_is_checked_inside_and_out(tmp_path):
+    """A user's file among the figures, a broken link and the cache folder are refused
+    (publishing would delete them, fail, or swap the cache away)."""
+    from moonshine.stages import check_replaceable
+
+    folder = tmp_path / "results" / "t"
+    (folder / "figures" / "sub").mkdir(parents=True)
+    (folder / "metrics.json").write_text("{}")
+    (folder / "figures" / "maps.png").write_bytes(b"")
+    (folder / "figures" / "my-notes.txt").write_text("mine")
+    with pytest.raises(ValueError, match=r"\(figures/my-notes.txt, figures/sub\), which "):
+        check_replaceable(folder, "t")
+    link = tmp_path / "link"
+    link.symlink_to(tmp_path / "gone")
+    with pytest.raises(ValueError, match="output.dir: .*link is a broken symbolic link"):
+        check_replaceable(link, "t")
+    for cache in (folder, folder.parent, folder / "figures"):
+        with pytest.raises(ValueError, match="overlaps the cache folder"):
+            check_replaceable(folder, "t", cache_dir=cache)
+    check_replaceable(tmp_path / "new", "t", cache_dir=tmp_path / "cache")
+
+
 def test_another_experiments_result_is_not_replaced(tmp_path):
     from moonshine.stages import check_replaceable, publish
 
