@@ -1,14 +1,13 @@
 # Mars from the 1963-65 single-pixel spectra (the paper's Sec. 4.2, Fig. 7), simulated
 # twin: the 234 spectra (13 bands, with gaps) of data_small/mars-1963-65.csv from Boyden
 # and Le Houga around the 1963-02-04 and 1965-03-09 oppositions; each row is seen from its
-# own observatory (`observer` is not used with observations). `simulate: true` keeps the
+# own observatory (so this config gives no `observer`). `simulate: true` keeps the
 # file's times, observatories, bands, gaps and 0.9% uncertainties (about 47 dB) and
 # replaces its magnitudes by a simulation of the Viking truth; set it to false to fit the
 # file's own values (with real photometry: Fig. 7d). The Mallama & Hilton (2018) phase
 # correction is on because real Mars follows it (see the README).
 name: mars-1965
 kind: planet
-observer: {site: geocenter}
 time: {start: 1963-01-01T00:00:00Z, stop: 1966-01-01T00:00:00Z, step: 1day}  # window of file rows
 observability: {min_target_altitude_deg: 20, max_sun_altitude_deg: -12}
 grid: {kind: latlon, n_lon: 24, n_lat: 12, supersample: 4}

@@ -491,6 +491,15 @@ class Target(Strict):
                              "or a non-empty list of them")
         return v
 
+    @model_validator(mode="after")
+    def _samplings_once(self):
+        runs = [s.model_dump() for s in self.sampling or ()]
+        twice = next((i for i, r in enumerate(runs) if r in runs[:i]), None)
+        if twice is not None:
+            raise ValueError(f"sampling[{twice}] repeats sampling[{runs.index(runs[twice])}]; "
+                             "give each run once")
+        return self
+
     @field_validator("sample_points")
     @classmethod
     def _points(cls, v):
@@ -752,6 +761,16 @@ class Sculpture(Strict):
 
     _strength = field_validator("strength")(_auto_or_positive)
 
+    @model_validator(mode="after")
+    def _once_each(self):
+        for name in ("scenes", "priors"):
+            items = getattr(self, name)
+            twice = next((i for i, v in enumerate(items) if v in items[:i]), None)
+            if twice is not None:
+                raise ValueError(f"{name}[{twice}]: {items[twice]} is listed twice; give each "
+                                 "once")
+        return self
+
 
 class Plan(Strict):
     """Defaults of ``moonshine plan`` (``moonshine.planner``): the budget (times, or nights
@@ -815,7 +834,10 @@ class Experiment(Strict):
             if self.kind != "earthshine":
                 raise ValueError("a list of observers is for kind: earthshine")
             labels = [o.label for o in self.observer]
-            twice = [i for i, name in enumerate(labels) if name in labels[:i]]
+            # A site given by coordinates is one place whether its longitude is -90 or 270.
+            places = [o.site or (round(o.lat_deg, 3), round((o.lon_deg + 180) % 360, 3))
+                      for o in self.observer]
+            twice = [i for i, p in enumerate(places) if p in places[:i]]
             if twice:
                 raise ValueError(f"observer[{twice[0]}]: {labels[twice[0]]} is listed twice; "
                                  "give each site once")
@@ -914,6 +936,39 @@ class Experiment(Strict):
 
     def canonical_json(self):
         return json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+
+
+#: Top-level sections each kind reads (besides name and kind).
+_SCULPTURE_SECTIONS = {"sculpture", "noise", "output"}
+
+
+def _unread_settings(exp):
+    """A message for the first setting given (``model_fields_set``) that the experiment's
+    kind does not read, or None."""
+    given = exp.model_fields_set - {"name", "kind"}
+    if exp.kind == "sculpture":
+        extra = sorted(given - _SCULPTURE_SECTIONS)
+        if extra:
+            return (f"{extra[0]}: the sculpture kind does not read it (it reads "
+                    f"{', '.join(sorted(_SCULPTURE_SECTIONS))})")
+        if exp.output.fits:
+            return "output.fits: the sculpture kind writes no maps as FITS; set it false"
+        return None
+    if exp.kind != "planet":
+        return None
+    if exp.target.orbit is not None:  # an exoplanet: the orbit places observer and Sun
+        extra = sorted(given & {"observer", "observability"})
+        if extra:
+            return (f"{extra[0]}: an exoplanet (target.orbit) is seen from afar, not from "
+                    "a site; remove it")
+    elif exp.observations is not None and "observer" in given:
+        return ("observer: each row of observations.file is seen from its own "
+                "observatory; remove observer")
+    extra = sorted(exp.target.model_fields_set & {"brdf", "sample_points"})
+    if extra:
+        return (f"target.{extra[0]}: the planet kind does not read it (the planet's BRDF is "
+                "scene.brdf; target.brdf and target.sample_points are the Moon's)")
+    return None
 
 
 def _loc(err):
@@ -1029,6 +1084,9 @@ def load(path):
         _input_file(path, "scene.truth.file", exp.scene.truth.file)
     if exp.observations is not None:
         _input_file(path, "observations.file", exp.observations.file)
+    unread = _unread_settings(exp)  # the file's settings: not the defaults a dump writes out
+    if unread:
+        raise ConfigError(f"{path}: {unread}")
     exp._base_dir = path.parent
     return exp
 

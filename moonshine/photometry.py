@@ -478,7 +478,7 @@ def make_twin_file(path, seed=1963, n_lon=90, n_lat=45, supersample=2, cache_dir
                                      TWIN_UNCERTAINTY_MAG if b in bands else None)
                                     for t, site, bands in spectra for b in MARS_BANDS])
         exp = Experiment.model_validate({
-            "name": "mars-1963-65-twin", "kind": "planet", "observer": {"site": "geocenter"},
+            "name": "mars-1963-65-twin", "kind": "planet",
             "time": {"start": "1962-01-01T00:00:00Z", "stop": "1966-01-01T00:00:00Z",
                      "step": "1day"},
             "grid": {"kind": "latlon", "n_lon": n_lon, "n_lat": n_lat,

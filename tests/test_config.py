@@ -142,6 +142,30 @@ BAD = [
                                "orbit": {"period_days": 365, "semi_major_axis_au": 1e-9,
                                          "periastron_time": "2010-01-01T00:00:00Z"}}),
      "passes inside its star (radius 0.00465 AU)"),
+    # Settings the kind would silently ignore.
+    ("a sculpture with a grid", lambda d: d.update(kind="sculpture"),
+     "grid: the sculpture kind does not read it (it reads noise, output, sculpture)"),
+    ("a sculpture as FITS", lambda d: [d.pop(k) for k in ("observer", "time", "grid")]
+     and d.update(kind="sculpture", output={"fits": True}),
+     "output.fits: the sculpture kind writes no maps as FITS"),
+    ("an exoplanet seen from Boston", lambda d: d.update(
+        kind="planet", target={"body": "earth", "spin": {"period_h": 24},
+                               "orbit": {"period_days": 365,
+                                         "periastron_time": "2010-01-01T00:00:00Z"}}),
+     "observer: an exoplanet (target.orbit) is seen from afar"),
+    ("a Hapke Mars in target", lambda d: d.update(
+        kind="planet", target={"body": "mars", "brdf": {"model": "hapke"}},
+        scene={"body": "mars", "brdf": {"model": "minnaert"}, "truth": {"uniform": 0.25}}),
+     "target.brdf: the planet kind does not read it (the planet's BRDF is scene.brdf"),
+    ("a sampling twice", lambda d: d.update(
+        kind="planet", target={"body": "mars", "sampling": [{"kind": "all"}, {"kind": "all"}]},
+        scene={"body": "mars", "brdf": {"model": "minnaert"}, "truth": {"uniform": 0.25}}),
+     "target: sampling[1] repeats sampling[0]; give each run once"),
+    ("a scene twice", lambda d: d.update(kind="sculpture", sculpture={
+        "scenes": ["sphere", "sphere"]}), "sculpture: scenes[1]: sphere is listed twice"),
+    ("one site at two longitudes", lambda d: d.update(observer=[
+        {"lat_deg": 10, "lon_deg": 0}, {"lat_deg": 10, "lon_deg": 360}]),
+     "observer[1]: 10.000,360.000 is listed twice"),
     ("a bad site in a network", lambda d: d.update(observer=[{"site": "boston"},
                                                             {"site": "paris"}]),
      "observer[1].site: 'paris' must be 'boston'"),
@@ -434,6 +458,20 @@ def test_times_file_is_read_in_order(tmp_path):
     with pytest.raises(config.ConfigError, match=r"times.csv:3: .* not after the time on "
                                                  r"line 2; list the times in increasing"):
         config.time_offsets(config.load(tmp_path / "exp.yaml"))
+
+
+def test_a_site_is_refused_beside_a_photometry_file(tmp_path):
+    """Each row names its observatory: an observer would be silently ignored."""
+    import shutil
+
+    shutil.copy(ROOT / "data_small" / "photometry-example.csv", tmp_path / "p.csv")
+    cfg = tmp_path / "exp.yaml"
+    cfg.write_text(yaml.safe_dump({**GOOD, "kind": "planet", "target": {"body": "mars"},
+                                   "observations": {"file": "p.csv"},
+                                   "scene": {"body": "mars", "brdf": {"model": "minnaert"},
+                                             "truth": {"uniform": 0.25}}}))
+    line = _assert_refused(tmp_path, cfg, "observer: each row of observations.file")
+    assert line.endswith("remove observer")
 
 
 def test_a_times_file_that_is_not_text_is_refused_on_load(tmp_path):

@@ -33,6 +33,8 @@ def make_config(tmp_path, name="planet-test", **sections):
     }
     for key, value in sections.items():
         cfg[key] = {**cfg[key], **value} if isinstance(value, dict) and key in cfg else value
+    if "observations" in sections:
+        del cfg["observer"]  # each row is seen from its own observatory
     path = tmp_path / f"{name}.yaml"
     path.write_text(yaml.safe_dump(cfg))
     return path
