@@ -215,12 +215,15 @@ def test_dask_local_workers_leave_ctrl_c_to_their_parent():
 
     from moonshine.executor import WORKER_ENV
 
-    probe = ("import signal, moonshine.cli; "
-             "print(signal.getsignal(signal.SIGINT) in (signal.SIG_IGN, 1))")
-    for env, handler in (({WORKER_ENV: "1"}, "True"), ({}, "False")):
+    # The handler before the import is the runner's: a background job starts ignoring it.
+    probe = ("import signal; before = signal.getsignal(signal.SIGINT); import moonshine.cli; "
+             "after = signal.getsignal(signal.SIGINT); "
+             "print(after == signal.SIG_IGN, after == before)")
+    for env in ({WORKER_ENV: "1"}, {}):
         r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
                            env={k: v for k, v in os.environ.items() if k != WORKER_ENV} | env)
-        assert r.stdout.strip() == handler, r.stderr
+        ignored, unchanged = r.stdout.split()
+        assert (ignored if env else unchanged) == "True", r.stderr
 
 
 def test_another_experiments_results_folder_is_refused_before_any_work(tmp_path):
