@@ -219,7 +219,7 @@ class Observer(Strict):
         return self.site or f"{self.lat_deg:.3f},{self.lon_deg:.3f}"
 
 
-#: Most instants a time span may give (a decade at 30 s; the ephemeris holds ~0.4 kB each).
+#: Most instants a time span may give (9.5 years at 30 s; the ephemeris holds ~0.4 kB each).
 MAX_INSTANTS = 10_000_000
 
 
@@ -938,7 +938,7 @@ class Experiment(Strict):
         return json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
 
 
-#: Top-level sections each kind reads (besides name and kind).
+#: Top-level sections the sculpture kind reads (besides name and kind).
 _SCULPTURE_SECTIONS = {"sculpture", "noise", "output"}
 
 
@@ -1076,9 +1076,9 @@ def load(path):
         exp = Experiment.model_validate(data)
     except ValidationError as e:
         raise ConfigError(format_error(e, path)) from None
+    exp._base_dir = path.parent
     if exp.time is not None and exp.time.times_file is not None:
         _input_file(path, "time.times_file", exp.time.times_file)
-        exp._base_dir = path.parent
         time_offsets(exp)  # its lines are checked now, not when the run reaches them
     if exp.kind != "sculpture" and exp.scene.truth.file is not None:
         _input_file(path, "scene.truth.file", exp.scene.truth.file)
@@ -1087,7 +1087,6 @@ def load(path):
     unread = _unread_settings(exp)  # the file's settings: not the defaults a dump writes out
     if unread:
         raise ConfigError(f"{path}: {unread}")
-    exp._base_dir = path.parent
     return exp
 
 
