@@ -123,7 +123,7 @@ def _until(exp, until, command, default=None):
         chain(exp, until)  # checks --until before any work
     except ValueError as e:
         _fail(str(e))
-    if default is not None and names.index(until) > names.index(default):
+    if default in names and names.index(until) > names.index(default):
         _fail(f"--until {until}: {command} stops at or before {default}; use moonshine run "
               f"--until {until}")
     return until

@@ -493,7 +493,9 @@ class Target(Strict):
 
     @model_validator(mode="after")
     def _samplings_once(self):
-        runs = [s.model_dump() for s in self.sampling or ()]
+        # uniform and all ignore seed (and all ignores n): equal runs whatever it says.
+        runs = [(s.kind, s.n if s.kind != "all" else None, s.seed if s.kind == "random"
+                 else None) for s in self.sampling or ()]
         twice = next((i for i, r in enumerate(runs) if r in runs[:i]), None)
         if twice is not None:
             raise ValueError(f"sampling[{twice}] repeats sampling[{runs.index(runs[twice])}]; "
@@ -942,10 +944,18 @@ class Experiment(Strict):
 _SCULPTURE_SECTIONS = {"sculpture", "noise", "output"}
 
 
+def _given(model):
+    """Fields set to something other than their default (a stage file's JSON dump sets
+    every field, to the defaults too)."""
+    fields = type(model).model_fields
+    return {k for k in model.model_fields_set
+            if getattr(model, k) != fields[k].get_default(call_default_factory=True)}
+
+
 def _unread_settings(exp):
-    """A message for the first setting given (``model_fields_set``) that the experiment's
-    kind does not read, or None."""
-    given = exp.model_fields_set - {"name", "kind"}
+    """A message for the first setting given (:func:`_given`) that the experiment's kind
+    does not read, or None."""
+    given = _given(exp) - {"name", "kind"}
     if exp.kind == "sculpture":
         extra = sorted(given - _SCULPTURE_SECTIONS)
         if extra:
@@ -964,21 +974,26 @@ def _unread_settings(exp):
     elif exp.observations is not None and "observer" in given:
         return ("observer: each row of observations.file is seen from its own "
                 "observatory; remove observer")
-    extra = sorted(exp.target.model_fields_set & {"brdf", "sample_points"})
+    extra = sorted(_given(exp.target) & {"brdf", "sample_points"})
     if extra:
         return (f"target.{extra[0]}: the planet kind does not read it (the planet's BRDF is "
                 "scene.brdf; target.brdf and target.sample_points are the Moon's)")
     return None
 
 
+#: How pydantic names a union's branch in a location: by the model (``Observer``), its
+#: validator (``function-after[_one_kind(), Observer]``) or ``list[...]``; not a key.
+_MODEL_NAMES = frozenset(c.__name__ for c in Strict.__subclasses__())
+
+
 def _loc(err):
     """A field's dotted name, list items by index (``sculpture.priors[0]``)."""
     out = ""
-    for p in err["loc"]:
+    for i, p in enumerate(err["loc"]):
         if isinstance(p, int):
             out += f"[{p}]"
-        elif p.isidentifier() and not p[0].isupper():  # not a union branch's tag
-            out += f".{p}" if out else p
+        elif i == 0 or not (p.startswith(("function-", "list[")) or p in _MODEL_NAMES):
+            out += f".{p}" if out else p  # a tag never comes first: that is the user's key
     return out
 
 
@@ -1079,7 +1094,10 @@ def load(path):
     exp._base_dir = path.parent
     if exp.time is not None and exp.time.times_file is not None:
         _input_file(path, "time.times_file", exp.time.times_file)
-        time_offsets(exp)  # its lines are checked now, not when the run reaches them
+        try:
+            time_offsets(exp)  # its lines are checked now, not when the run reaches them
+        except ConfigError as e:
+            raise ConfigError(f"{path}: {e}") from None
     if exp.kind != "sculpture" and exp.scene.truth.file is not None:
         _input_file(path, "scene.truth.file", exp.scene.truth.file)
     if exp.observations is not None:
@@ -1125,14 +1143,15 @@ def time_offsets(exp):
                 try:
                     stamps.append(parse_utc(line.split(",")[0]))
                 except ValueError as e:
-                    raise ConfigError(f"{f}:{i}: {line!r} {e}") from None
+                    raise ConfigError(f"time.times_file: {f}:{i}: {line!r} {e}") from None
                 # Nights are cut at gaps between consecutive instants: order matters.
                 if last is not None and stamps[-1] <= stamps[-2]:
-                    raise ConfigError(f"{f}:{i}: {line!r} is not after the time on line "
-                                      f"{last}; list the times in increasing order, once each")
+                    raise ConfigError(f"time.times_file: {f}:{i}: {line!r} is not after the "
+                                      f"time on line {last}; list the times in increasing "
+                                      "order, once each")
                 last = i
         if not stamps:
-            raise ConfigError(f"{f}: no times in the file")
+            raise ConfigError(f"time.times_file: {f}: no times in the file")
         return stamps[0], np.array([(s - stamps[0]).total_seconds() for s in stamps])
     start, stop, step = parse_utc(t.start), parse_utc(t.stop), t.step_s
     n = math.ceil((stop - start).total_seconds() / step - 1e-9)

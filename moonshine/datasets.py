@@ -432,8 +432,6 @@ def read_h5_map(path, grid, bands=("gray",)):
                         f"({grid.n_pix},) for grid {grid.describe()}")
     if not np.all(np.isfinite(x)):
         raise DataError(f"{path}: x holds {int(np.sum(~np.isfinite(x)))} non-finite values")
-    if x.min() < 0 or x.max() > 1:
-        raise DataError(f"{path}: x spans {x.min():g} to {x.max():g}; albedos lie in [0, 1]")
     if names is not None:
         names = [n.decode() if isinstance(n, bytes) else str(n) for n in np.atleast_1d(names)]
         if len(names) != x.shape[0]:
@@ -442,10 +440,16 @@ def read_h5_map(path, grid, bands=("gray",)):
         missing = [b for b in bands if b not in names]
         if missing:
             raise DataError(f"{path}: band {missing[0]!r} not in file bands {names}")
-        return x[[names.index(b) for b in bands]]
-    if x.shape[0] != len(bands):
+        x = x[[names.index(b) for b in bands]]
+    elif x.shape[0] != len(bands):
         raise DataError(f"{path}: x has {x.shape[0]} band(s), {len(bands)} requested "
                         f"({', '.join(bands)}); add an attribute 'bands' to x to select")
+    if x.min() < 0 or x.max() > 1:
+        raise DataError(f"{path}: x spans {x.min():g} to {x.max():g}; albedos lie in [0, 1]")
+    black = [b for b, row in zip(bands, x, strict=True) if not row.any()]
+    if black:
+        raise DataError(f"{path}: band {black[0]} is 0 everywhere: no light to set the "
+                        "noise by")
     return x
 
 

@@ -222,15 +222,15 @@ def _check_row(rec, bands):
     if not has_value:
         # A gap.  A magnitude uncertainty is still a relative uncertainty (for simulated
         # twins); a flux uncertainty without its flux is not.
+        f = sigma = math.nan
         rel = MAG_TO_REL * unc if unc is not None and "magnitude" in rec else math.nan
-        return (when, site, band, math.nan, math.nan, rel), None
-    if mag is not None:
+    elif mag is not None:
         f = float(magnitude_to_flux(mag, band))
         sigma, rel = MAG_TO_REL * f * unc, MAG_TO_REL * unc
     else:
         f, sigma = flux, unc
         rel = unc / flux if flux > 0 else math.nan
-    if rel < MIN_RELATIVE_UNCERTAINTY:  # a zero flux (nan) passes
+    if rel < MIN_RELATIVE_UNCERTAINTY:  # nan (a zero flux, a bare gap) passes
         return None, (f"uncertainty {unc:g} is below {MIN_RELATIVE_UNCERTAINTY:g} of the "
                       "value (1 ppm): more precise than photometry, and than the solver "
                       "can use")

@@ -945,6 +945,10 @@ RESULT_ENTRIES = frozenset({
     "plan.md", "schedule.csv", "x_hat.fits", "x_std.fits", "x_true.fits"})
 
 
+#: Files a result writes among its figures besides the PNGs.
+FIGURE_EXTRAS = frozenset({"sculpture_table.md"})
+
+
 def check_replaceable(folder, experiment, cache_dir=None):
     """Refuse to replace ``folder`` unless it is absent, empty or a results folder (its
     ``metrics.json`` and nothing but :data:`RESULT_ENTRIES`, PNGs in ``figures``) of the
@@ -980,7 +984,8 @@ def check_replaceable(folder, experiment, cache_dir=None):
     foreign = sorted(names - RESULT_ENTRIES)
     if (folder / "figures").is_dir():  # figures are PNGs, named per band and run
         foreign += sorted(f"figures/{p.name}" for p in (folder / "figures").iterdir()
-                          if p.suffix != ".png" or not p.is_file())
+                          if not p.is_file() or (p.suffix != ".png"
+                                                 and p.name not in FIGURE_EXTRAS))
     if foreign:
         shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
         raise ValueError(f"output.dir: {folder} holds files a result does not ({shown}), "

@@ -64,6 +64,12 @@ def test_simulate_stops_at_the_observations(tmp_path):
     assert not (tmp_path / "c").exists() and not (tmp_path / "results").exists()
 
 
+def test_simulate_of_a_kind_without_observe_runs_the_stage_named():
+    from moonshine import cli, config
+
+    assert cli._until(config.load(SCULPTURE), "sculpture", "simulate", "observe") == "sculpture"
+
+
 def test_plan_does_not_apply_to_a_rim(tmp_path):
     r = run_cli("plan", ROOT / "configs" / "earth-rim-0.4.yaml", "-k", "5", "--cache-dir",
                 tmp_path / "c", cwd=tmp_path)

@@ -16,13 +16,18 @@ GOOD = {"name": "t", "kind": "earthshine", "observer": {"site": "boston"},
 
 
 @pytest.mark.parametrize("path", sorted((ROOT / "configs").glob("*.yaml")), ids=lambda p: p.name)
-def test_shipped_configs_load(path):
+def test_shipped_configs_load(path, tmp_path):
     exp = config.load(path)
     assert exp.name == path.stem
     # Stage files store the config as JSON, with every default written out; reports
-    # validate it again.
+    # validate it again, and a user may load it as an experiment file.
     again = config.Experiment.model_validate(json.loads(exp.canonical_json()))
     assert again.canonical_json() == exp.canonical_json()
+    (tmp_path / "configs").mkdir()
+    (tmp_path / "data_small").symlink_to(ROOT / "data_small")  # relative input files
+    dumped = tmp_path / "configs" / path.name
+    dumped.write_text(exp.canonical_json())  # JSON is YAML
+    assert config.load(dumped).canonical_json() == exp.canonical_json()
 
 
 @pytest.mark.parametrize("text, seconds", [("30s", 30), ("3min", 180), ("1h", 3600),
@@ -148,15 +153,24 @@ BAD = [
     ("a sculpture as FITS", lambda d: [d.pop(k) for k in ("observer", "time", "grid")]
      and d.update(kind="sculpture", output={"fits": True}),
      "output.fits: the sculpture kind writes no maps as FITS"),
-    ("an exoplanet seen from Boston", lambda d: d.update(
-        kind="planet", target={"body": "earth", "spin": {"period_h": 24},
+    ("an exoplanet seen from Boyden", lambda d: d.update(
+        kind="planet", observer={"site": "boyden"}, target={"body": "earth", "spin": {"period_h": 24},
                                "orbit": {"period_days": 365,
                                          "periastron_time": "2010-01-01T00:00:00Z"}}),
      "observer: an exoplanet (target.orbit) is seen from afar"),
-    ("a Hapke Mars in target", lambda d: d.update(
-        kind="planet", target={"body": "mars", "brdf": {"model": "hapke"}},
+    ("a Minnaert Mars in target", lambda d: d.update(
+        kind="planet", target={"body": "mars", "brdf": {"model": "minnaert"}},
         scene={"body": "mars", "brdf": {"model": "minnaert"}, "truth": {"uniform": 0.25}}),
      "target.brdf: the planet kind does not read it (the planet's BRDF is scene.brdf"),
+    ("a uniform sampling twice", lambda d: d.update(
+        kind="planet", target={"body": "mars", "sampling": [
+            {"kind": "uniform", "n": 10}, {"kind": "uniform", "n": 10, "seed": 5}]},
+        scene={"body": "mars", "brdf": {"model": "minnaert"}, "truth": {"uniform": 0.25}}),
+     "target: sampling[1] repeats sampling[0]"),
+    ("Noise for noise", lambda d: d.update(Noise={"psnr_db": 3}),
+     "Noise: is not a known key"),
+    ("a hyphen for an underscore", lambda d: d.update(reconstruction={"max-iter": 30}),
+     "reconstruction.max-iter: 30 is not a known key"),
     ("a sampling twice", lambda d: d.update(
         kind="planet", target={"body": "mars", "sampling": [{"kind": "all"}, {"kind": "all"}]},
         scene={"body": "mars", "brdf": {"model": "minnaert"}, "truth": {"uniform": 0.25}}),
@@ -466,7 +480,8 @@ def test_a_site_is_refused_beside_a_photometry_file(tmp_path):
 
     shutil.copy(ROOT / "data_small" / "photometry-example.csv", tmp_path / "p.csv")
     cfg = tmp_path / "exp.yaml"
-    cfg.write_text(yaml.safe_dump({**GOOD, "kind": "planet", "target": {"body": "mars"},
+    cfg.write_text(yaml.safe_dump({**GOOD, "kind": "planet", "observer": {"site": "boyden"},
+                                   "target": {"body": "mars"},
                                    "observations": {"file": "p.csv"},
                                    "scene": {"body": "mars", "brdf": {"model": "minnaert"},
                                              "truth": {"uniform": 0.25}}}))

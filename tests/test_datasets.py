@@ -144,12 +144,9 @@ def test_mars_facts():
 
 
 def test_mars_photometric_bands():
-    """Mars is red: mean albedo rises from the UV to the near IR; a Minnaert sphere of the
-    V map's mean has the geometric albedo 0.15-0.17 (VALIDATION.md; Mars's V magnitude
-    is checked against Mallama & Hilton in test_planet_kind); surface contrast is weak in
-    the UV."""
-    from moonshine.brdf import minnaert_geometric_albedo
-
+    """Mars is red: mean albedo rises from the UV to the near IR (its V level is checked
+    against Mallama & Hilton's magnitudes in test_planet_kind); surface contrast is weak
+    in the UV."""
     grid = LatLonGrid(24, 12)
     bands = list(D.MARS_BANDS)
     assert len(bands) == 13 and {"U", "B", "V", "730nm"} <= set(bands)
@@ -158,7 +155,6 @@ def test_mars_photometric_bands():
     narrow = [b for b in bands if b.endswith("nm")]
     assert np.all(np.diff([mean[b] for b in narrow]) > 0)
     assert mean["U"] < mean["B"] < mean["V"]
-    assert 0.15 <= mean["V"] * minnaert_geometric_albedo(0.72) <= 0.17
     rel = {b: x[bands.index(b)].std() / mean[b] for b in ("315nm", "730nm")}
     assert rel["315nm"] < 0.5 * rel["730nm"]
     assert np.all(x > 0)
@@ -209,6 +205,7 @@ def test_h5_file(tmp_path):
     ("text", "x holds |S1 values, not albedos"),
     ("negative", "x spans -5 to -5; albedos lie in"),
     ("fifty", "x spans 50 to 50; albedos lie in"),
+    ("black", "band gray is 0 everywhere: no light to set the noise by"),
 ])
 def test_h5_errors_name_the_file(tmp_path, content, match):
     grid = LatLonGrid(6, 3)
@@ -220,8 +217,8 @@ def test_h5_errors_name_the_file(tmp_path, content, match):
             f["x"] = np.full(18, np.nan)
         elif content == "text":
             f["x"] = np.array([b"a"] * 18)
-        elif content in ("negative", "fifty"):
-            f["x"] = np.full(18, -5.0 if content == "negative" else 50.0)
+        elif content in ("negative", "fifty", "black"):
+            f["x"] = np.full(18, {"negative": -5.0, "fifty": 50.0, "black": 0.0}[content])
         else:
             f["y"] = np.zeros(18)
     with pytest.raises(D.DataError, match=match) as err:

@@ -57,6 +57,7 @@ BAD_CASES = [  # (row, expected reason fragment)
     ("1963-02-04T21:30:00Z,le-houga,730nm,-1.35,,-0.01", "uncertainty -0.01 must be > 0"),
     ("1963-02-04T21:30:00Z,le-houga,607nm,-1.35,,", "uncertainty is required"),
     ("1963-02-04T21:30:00Z,le-houga,V,-1.35,,1e-12", "uncertainty 1e-12 is below 1e-06 of the"),
+    ("1963-02-04T21:30:00Z,le-houga,U,,,1e-12", "uncertainty 1e-12 is below 1e-06 of the"),
     ("1963-02-04T21:30:00Z,le-houga,B,,2e-11,1e-20", "uncertainty 1e-20 is below 1e-06 of the"),
     ("1963-02-04T21:30:00Z,le-houga,552nm,abc,,0.01", "magnitude 'abc' is not a number"),
     ("1963-02-04T21:30:00Z,le-houga,501nm,-1.3,2e-11,0.01", "magnitude or flux, not both"),

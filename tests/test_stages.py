@@ -126,6 +126,7 @@ def test_a_results_folder_is_checked_inside_and_out(tmp_path):
     (folder / "figures" / "sub").mkdir(parents=True)
     (folder / "metrics.json").write_text("{}")
     (folder / "figures" / "maps.png").write_bytes(b"")
+    (folder / "figures" / "sculpture_table.md").write_text("| a |")  # the sculpture's
     (folder / "figures" / "my-notes.txt").write_text("mine")
     with pytest.raises(ValueError, match=r"\(figures/my-notes.txt, figures/sub\), which "):
         check_replaceable(folder, "t")
