@@ -154,9 +154,9 @@ BAD = [
      and d.update(kind="sculpture", output={"fits": True}),
      "output.fits: the sculpture kind writes no maps as FITS"),
     ("an exoplanet seen from Boyden", lambda d: d.update(
-        kind="planet", observer={"site": "boyden"}, target={"body": "earth", "spin": {"period_h": 24},
-                               "orbit": {"period_days": 365,
-                                         "periastron_time": "2010-01-01T00:00:00Z"}}),
+        kind="planet", observer={"site": "boyden"},
+        target={"body": "earth", "spin": {"period_h": 24},
+                "orbit": {"period_days": 365, "periastron_time": "2010-01-01T00:00:00Z"}}),
      "observer: an exoplanet (target.orbit) is seen from afar"),
     ("a Minnaert Mars in target", lambda d: d.update(
         kind="planet", target={"body": "mars", "brdf": {"model": "minnaert"}},
