@@ -316,8 +316,8 @@ def entry_realizations(tr):
 
 # The generic scene; its version moves on with the Mars band albedos (now set by each
 # band's geometric albedo), so no planet scene cached before is reused.
-stage("scene", extends("scene", "1"), upstream=("ephemeris", "observability"),
-      sections=("grid", "scene"), kinds=KIND)(S.scene_stage)
+_scene = STAGES[(None, "scene")]
+stage("scene", extends("scene", "1"), _scene.upstream, _scene.sections, KIND)(_scene.run)
 
 
 @stage("observe", "3", upstream=("ephemeris", "transfer", "scene"),
