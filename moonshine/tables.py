@@ -38,14 +38,39 @@ def read_metrics(results_dir):
     return m
 
 
+#: Fields of ``runs`` that name a run; every other field the tables show is a number.
+TEXT_FIELDS = frozenset({"variant", "sampling", "scene", "prior"})
+
+
+def _is_number(v):
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
 def _get(m, dotted):
-    """The value at a dotted key; keys joined by spaces give ``"a / b"``."""
-    if " " in dotted:
-        values = [_get(m, k) for k in dotted.split()]
-        return None if all(v is None for v in values) else " / ".join(map(_fmt, values))
+    """The value at a dotted key, or None."""
     for part in dotted.split("."):
         m = m.get(part) if isinstance(m, dict) else None
     return m
+
+
+def _cell(m, key, path):
+    """The formatted value at ``key`` (keys joined by spaces give ``"a / b"``);
+    :class:`TableError` naming the field if its value has the wrong type, since a
+    hand-edited file would otherwise print as if it were a score."""
+    if " " in key:
+        values = [_get(m, k) for k in key.split()]
+        return "" if all(v is None for v in values) else \
+            " / ".join(_cell(m, k, path) for k in key.split())
+    v = _get(m, key)
+    if key in TEXT_FIELDS:
+        ok, allowed = v is None or isinstance(v, str), "a string"
+    else:  # a count may be given per part, e.g. the sculpture's observations per scene
+        ok = v is None or _is_number(v) or (
+            isinstance(v, dict) and all(_is_number(x) for x in v.values()))
+        allowed = "a number (or an object of numbers)"
+    if not ok:
+        raise TableError(f"{path}: {key} is {json.dumps(v)}, must be {allowed}")
+    return _fmt(v)
 
 
 def _fmt(v):
@@ -67,12 +92,13 @@ def results_table(results_dirs):
     lines = ["| " + " | ".join(c for c, _ in COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
     for d in results_dirs:
         m = read_metrics(d)
-        if all(_get(m, k) is None for _, k in COLUMNS[1:]):
+        if all(_get(m, k) is None for _, c in COLUMNS[1:] for k in c.split()):
             hint = "; its runs: moonshine table --runs" if "runs" in m else ""
             raise TableError(f"{Path(d) / 'metrics.json'}: has none of the table's fields ("
                              + ", ".join(k.replace(" ", ", ") for _, k in COLUMNS[1:])
                              + f"){hint}")
-        cells = [Path(d).name] + [_fmt(_get(m, k)) for _, k in COLUMNS[1:]]
+        path = Path(d) / "metrics.json"
+        cells = [Path(d).name] + [_cell(m, k, path) for _, k in COLUMNS[1:]]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -95,5 +121,5 @@ def runs_table(results_dir, keys=("variant", "sampling", "n", "noise_psnr_db", "
     head = [k.rpartition(".")[2] for k in present]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in runs:
-        lines.append("| " + " | ".join(_fmt(_get(r, k)) for k in present) + " |")
+        lines.append("| " + " | ".join(_cell(r, k, path) for k in present) + " |")
     return "\n".join(lines) + "\n"

@@ -103,6 +103,11 @@ def test_given_until_is_named(tmp_path):
     ('{"runs": 3}', True, "runs must be a list of objects"),
     ('{"runs": [1]}', True, "runs must be a list of objects"),
     ("{oops", False, "not valid JSON"),
+    ('{"psnr_db": "high"}', False, 'psnr_db is "high", must be a number'),
+    ('{"n_pixels_seen": 3, "n_pixels_scored": true}', False, "n_pixels_scored is true"),
+    ('{"uniform_fit": {"psnr_db": [1]}}', False, "uniform_fit.psnr_db is [1]"),
+    ('{"runs": [{"psnr_db": 1, "pearson_r": "0.5"}]}', True, 'pearson_r is "0.5"'),
+    ('{"runs": [{"psnr_db": 1, "variant": 2}]}', True, "variant is 2, must be a string"),
 ])
 def test_table_refuses_what_is_not_metrics(text, runs, needle, tmp_path):
     d = tmp_path / "exp"
