@@ -296,24 +296,27 @@ def h_function(x, w):
 
 
 @register_jitable
-def hapke_smooth_core(mu0, mu, cos_g, w, b0, h, xi):
-    """Hapke BRDF (1/sr) of a smooth surface: ``r / mu0`` with Hapke's (1981) ``r``.
-
-    ``f = w / (4 pi) / (mu0 + mu) * ((1 + B(g)) p(g) + H(mu0) H(mu) - 1)``.
-    Pure arithmetic for ``mu0, mu > 0``.
-    """
-    ms = (1.0 + shoe(cos_g, b0, h)) * hg_phase(cos_g, xi)
-    ms = ms + h_function(mu0, w) * h_function(mu, w) - 1.0
-    return w / (4.0 * np.pi) / (mu0 + mu) * ms
-
-
-@register_jitable
 def _eta(mu, sin, tan_t, chi):
     """Hapke (1984) eq. 48: the effective cosine of a rough surface at psi = 0."""
     cot = np.minimum(mu / (tan_t * sin + _TINY), 1e150)  # cot(theta_bar) cot(angle)
     e1 = np.exp(-2.0 / np.pi * cot)
     e2 = np.exp(-1.0 / np.pi * cot * cot)
     return chi * (mu + sin * tan_t * e2 / (2.0 - e1)), e1, e2
+
+
+@register_jitable
+def rough_cosines(mu_a, sin_a, eta_a, e1_a, e2_a, mu_b, sin_b, e1_b, e2_b, cos_psi, psi,
+                  tan_t, chi):
+    """Hapke (1984) eqs. 46, 47, 50 for the direction ``a`` nearer the normal
+    (``mu_a >= mu_b``): effective cosines ``(mu_a_eff, mu_b_eff)`` and the denominator
+    ``1 - f + f chi mu_a / eta_a`` of S.  Hapke's other case (eqs. 49, 50', 51) is
+    this one with incidence and emission interchanged."""
+    sin2_half = 0.5 * (1.0 - cos_psi)
+    f = np.exp(-2.0 * np.sqrt((1.0 - cos_psi) / (1.0 + cos_psi + _TINY)))  # exp(-2 tan psi/2)
+    d = 2.0 - e1_b - psi / np.pi * e1_a
+    m_a = chi * (mu_a + sin_a * tan_t * (cos_psi * e2_b + sin2_half * e2_a) / d)
+    m_b = chi * (mu_b + sin_b * tan_t * (e2_b - sin2_half * e2_a) / d)
+    return m_a, m_b, 1.0 - f + f * chi * mu_a / eta_a
 
 
 @register_jitable
@@ -332,25 +335,26 @@ def roughness_core(mu0, mu, cos_g, tan_t):
     cos_psi = (cos_g - mu0 * mu) / (sin0 * sin1 + _TINY)
     cos_psi = np.minimum(np.maximum(cos_psi, -1.0), 1.0)
     psi = np.arccos(cos_psi)
-    sin2_half = 0.5 * (1.0 - cos_psi)
-    f = np.exp(-2.0 * np.sqrt((1.0 - cos_psi) / (1.0 + cos_psi + _TINY)))
     eta0, e1_0, e2_0 = _eta(mu0, sin0, tan_t, chi)
     eta1, e1_1, e2_1 = _eta(mu, sin1, tan_t, chi)
-    # Case i <= e (mu0 >= mu), Hapke (1984) eqs. 46, 47, 50.
-    d_a = 2.0 - e1_1 - psi / np.pi * e1_0
-    m0_a = chi * (mu0 + sin0 * tan_t * (cos_psi * e2_1 + sin2_half * e2_0) / d_a)
-    m1_a = chi * (mu + sin1 * tan_t * (e2_1 - sin2_half * e2_0) / d_a)
-    den_a = 1.0 - f + f * chi * mu0 / eta0
-    # Case i >= e (mu0 <= mu), eqs. 49, 50', 51.
-    d_b = 2.0 - e1_0 - psi / np.pi * e1_1
-    m0_b = chi * (mu0 + sin0 * tan_t * (e2_0 - sin2_half * e2_1) / d_b)
-    m1_b = chi * (mu + sin1 * tan_t * (cos_psi * e2_0 + sin2_half * e2_1) / d_b)
-    den_b = 1.0 - f + f * chi * mu / eta1
+    m0_a, m1_a, den_a = rough_cosines(mu0, sin0, eta0, e1_0, e2_0, mu, sin1, e1_1, e2_1,
+                                      cos_psi, psi, tan_t, chi)  # i <= e
+    m1_b, m0_b, den_b = rough_cosines(mu, sin1, eta1, e1_1, e2_1, mu0, sin0, e1_0, e2_0,
+                                      cos_psi, psi, tan_t, chi)  # i >= e
     a = 0.5 * (1.0 + np.sign(mu0 - mu))
     m0 = a * m0_a + (1.0 - a) * m0_b
     m1 = a * m1_a + (1.0 - a) * m1_b
     s_over_mu0 = m1 / eta1 / eta0 * chi * (a / den_a + (1.0 - a) / den_b)
     return m0, m1, s_over_mu0
+
+
+@register_jitable
+def rough_hapke(m0, m1, s_over_mu0, cos_g, w, b0, h, xi):
+    """Hapke BRDF (1/sr) from the effective cosines and ``S / mu0`` (Hapke 1984, eq. 52):
+    ``w/(4 pi) m0/(m0 + m1) [(1 + B(g)) p(g) + H(m0) H(m1) - 1] S / mu0``."""
+    ms = (1.0 + shoe(cos_g, b0, h)) * hg_phase(cos_g, xi)
+    ms = ms + h_function(m0, w) * h_function(m1, w) - 1.0
+    return w / (4.0 * np.pi) * m0 / (m0 + m1) * ms * s_over_mu0
 
 
 @register_jitable
@@ -362,9 +366,7 @@ def hapke_core(mu0, mu, cos_g, w, b0, h, xi, tan_t):
     Henyey-Greenstein lobe and the 2002 H functions.  ``tan_t = tan(theta_bar)``.
     """
     m0, m1, s_over_mu0 = roughness_core(mu0, mu, cos_g, tan_t)
-    ms = (1.0 + shoe(cos_g, b0, h)) * hg_phase(cos_g, xi)
-    ms = ms + h_function(m0, w) * h_function(m1, w) - 1.0
-    return w / (4.0 * np.pi) * m0 / (m0 + m1) * ms * s_over_mu0
+    return rough_hapke(m0, m1, s_over_mu0, cos_g, w, b0, h, xi)
 
 
 def hapke(

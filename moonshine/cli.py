@@ -141,7 +141,7 @@ def _run(config, cache_dir, until, force, quiet, verbose, scheduler="local", com
         parse_spec(scheduler)
     except SchedulerError as e:
         _fail(f"--scheduler {e.spec!r}: {e.reason}")
-    warnings.formatwarning = lambda msg, cat, *a, **k: f"warning: {msg}\n"
+    _one_line_warnings()
     log = _configure_logging(verbose)
     # dask.distributed logs every worker start and stop at INFO: only with -v.  Under
     # --quiet nothing: a loaded machine's teardown races log heartbeat ERRORs that
@@ -168,17 +168,23 @@ def _run(config, cache_dir, until, force, quiet, verbose, scheduler="local", com
     except (CacheError, ValueError) as e:
         _fail(str(e))
     except KeyboardInterrupt:
-        click.echo("interrupted: completed stages are kept in the cache", err=True)
-        if scheduler.startswith("dask") and not verbose:
-            _silence_stderr()
-        sys.exit(130)
-    missing = [r["name"] for r in records if r["status"] == "not built"]
-    if missing and not quiet:
-        click.echo(f"not built yet: {', '.join(missing)}")
+        _exit_interrupted(silence=scheduler.startswith("dask") and not verbose)
     final = records[-1] if records else None
     if final and str(final["path"]).endswith("metrics.json") and not quiet:
         click.echo(_result_summary(final["path"]))
     return records
+
+
+def _one_line_warnings():
+    warnings.formatwarning = lambda msg, cat, *a, **k: f"warning: {msg}\n"
+
+
+def _exit_interrupted(silence=False):
+    """Exit 130 on Ctrl-C; ``silence``: drop the dask workers' shutdown chatter."""
+    click.echo("interrupted: completed stages are kept in the cache", err=True)
+    if silence:
+        _silence_stderr()
+    sys.exit(130)
 
 
 def _result_summary(path):
@@ -372,9 +378,8 @@ def stages(config, cache_dir):
 
     exp = _load(config)
     for row in plan(exp, Cache(cache_dir)):
-        st = get_stage(exp.kind, row["name"])
-        ups = ", ".join(st.upstream) if st else ""
-        click.echo(f"{row['name']:<14} {row['status']:<10} {row['path'] or '-'}"
+        ups = ", ".join(get_stage(exp.kind, row["name"]).upstream)
+        click.echo(f"{row['name']:<14} {row['status']:<10} {row['path']}"
                    + (f"   <- {ups}" if ups else ""))
 
 
@@ -391,15 +396,14 @@ def plan_cmd(config, budget, nights, cache_dir, quiet):
     from .planner import comparison_table, run_plan
 
     exp = _load(config)
-    warnings.formatwarning = lambda msg, cat, *a, **k: f"warning: {msg}\n"
+    _one_line_warnings()
     try:
         m = run_plan(exp, cache_dir, budget=budget, nights=nights,
                      progress=_progress_factory(quiet))
     except (CacheError, ValueError) as e:
         _fail(str(e))
     except KeyboardInterrupt:
-        click.echo("interrupted: completed stages are kept in the cache", err=True)
-        sys.exit(130)
+        _exit_interrupted()
     if not quiet:
         from .pipeline import plan_dir
 

@@ -49,7 +49,8 @@ from scipy.interpolate import PchipInterpolator
 from scipy.optimize import brentq
 from scipy.special import ive, ndtr, ndtri, sph_legendre_p_all
 
-EARTH_RADIUS_KM = 6371.0
+from .constants import EARTH_RADIUS_KM
+
 MEAN_COVER = 0.64  # the paper (from ISCCP); ISCCP C 0.63, D 0.66-0.68
 CLOUD_ALBEDO = 0.6  # typical clouds 0.4-0.6, optically thick 0.7-0.8
 LIFETIME_DAYS = 3.0  # continent-sized cloud systems (the paper, Sec. 4.1)

@@ -4,7 +4,6 @@ Every field is validated on load; a bad value becomes a :class:`ConfigError`
 whose one-line message names the file, the field, the value and what is allowed.
 """
 
-import json
 import math
 import numbers
 import os
@@ -179,13 +178,6 @@ def parse_utc(value):
 
 class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class Site(Strict):
-    lat_deg: Float = Field(ge=-90, le=90)
-    lon_deg: Float = Field(ge=-180, le=360)
-    elevation_m: Float = Field(0.0, ge=-500, le=9000)
-    name: str | None = None
 
 
 class Observer(Strict):
@@ -729,7 +721,8 @@ class SculptureComplex(Strict):
 
 
 class SculptureTruth(Strict):
-    """The synthetic sky: a uniform sky plus a round sun of ``sun_radiance``."""
+    """The synthetic environment (``sculpture_analysis.sky_lighting``): a sky brightening
+    towards the horizon, two buildings, ground fields, and a round sun of ``sun_radiance``."""
 
     sun_lat_deg: Float = Field(35.0, ge=-90, le=90)
     sun_lon_deg: Float = Field(40.0, ge=-360, le=360)
@@ -898,9 +891,11 @@ class Experiment(Strict):
         if self.noise.realizations > 1 and self.kind not in ("rim", "planet"):
             raise ValueError("noise.realizations > 1 is for kinds rim and planet")
         if self.noise.realizations > 1 and self.observations is not None:
-            # The same words as moonshine.stages_planet.realizations, caught before a run.
             raise ValueError("noise.realizations > 1 repeats a simulation: it does not apply "
                              "to observations.file")
+        if self.noise.realizations > 1 and self.target.orbit is not None:
+            raise ValueError("noise.realizations > 1 is not supported for an exoplanet "
+                             "(target.orbit)")
         m, rec = self.reconstruction.marginalize, self.reconstruction
         if m is not None and self.scene.clouds is None:
             raise ValueError("reconstruction.marginalize needs scene.clouds (a time-varying "
@@ -937,7 +932,9 @@ class Experiment(Strict):
         return value.model_dump(mode="json") if isinstance(value, BaseModel) else value
 
     def canonical_json(self):
-        return json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+        from .cache import canonical
+
+        return canonical(self.model_dump(mode="json"))
 
 
 #: Top-level sections the sculpture kind reads (besides name and kind).

@@ -191,15 +191,6 @@ def _image_area_weights(h, w):
     return (np.sin(edges[:-1]) - np.sin(edges[1:]))[:, None] * np.ones((1, w))
 
 
-def weighted_quantile(values, weights, q):
-    """Quantiles ``q`` (in [0, 1]) of ``values`` under ``weights`` (inverse of the CDF)."""
-    values, weights = np.ravel(values), np.ravel(weights)
-    order = np.argsort(values, kind="stable")
-    cdf = np.cumsum(weights[order])
-    cdf /= cdf[-1]
-    return values[order][np.searchsorted(cdf, q)]
-
-
 def _rescale_quantiles(lum, lo_q, hi_q, albedo_range, max_abs_lat=60.0):
     """Affine map ``(gain, offset)`` sending luminance quantiles to ``albedo_range``.
 
@@ -208,7 +199,8 @@ def _rescale_quantiles(lum, lo_q, hi_q, albedo_range, max_abs_lat=60.0):
     h, w = lum.shape
     lat = 90.0 - (np.arange(h) + 0.5) * 180.0 / h
     keep = np.abs(lat) < max_abs_lat
-    lo, hi = weighted_quantile(lum[keep], _image_area_weights(h, w)[keep], [lo_q, hi_q])
+    lo, hi = np.quantile(lum[keep], [lo_q, hi_q], weights=_image_area_weights(h, w)[keep],
+                         method="inverted_cdf")
     gain = (albedo_range[1] - albedo_range[0]) / (hi - lo)
     return gain, albedo_range[0] - gain * lo
 

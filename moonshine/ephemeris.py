@@ -23,13 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-AU_KM = 149597870.700
-C_KM_S = 299792.458
-DAY_S = 86400.0
-J2000 = 2451545.0
+from .constants import C_KM_S, DAY_S
 
-#: Mean radii in km (DESIGN.md: surfaces are spheres unless a config says otherwise).
-RADIUS_KM = {"earth": 6371.0, "moon": 1737.4, "mars": 3389.5}
+J2000 = 2451545.0
 
 #: Named observing sites: (north latitude deg, east longitude deg, elevation m).
 SITES = {
@@ -41,8 +37,6 @@ SITES = {
     "le-houga": (43.7761, -0.1794, 148.0),
     "mauna-loa": (19.540, -155.573, 3397.0),
 }
-
-BODIES = ("sun", "moon", "mars")
 
 
 class EphemerisError(ValueError):
@@ -82,12 +76,6 @@ def timescale():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         return load.timescale(builtin=True)
-
-
-def kernel_span_jd():
-    """``(first, last)`` TDB Julian dates covered by every segment of the kernel."""
-    segs = load_kernel().segments
-    return max(s.start_jd for s in segs), min(s.end_jd for s in segs)
 
 
 def earth_rotation_angle(jd_ut1):

@@ -37,7 +37,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .transport.planet import AU_KM, SOLAR_FLUX_1AU, planet_matrix
+from .constants import AU_KM, DAY_S, SOLAR_FLUX_1AU
+from .transport.planet import planet_matrix
 
 #: Parsec in km (IAU 2015 Resolution B2: 648000/pi au).
 PC_KM = 648_000.0 / np.pi * AU_KM
@@ -45,7 +46,6 @@ PC_KM = 648_000.0 / np.pi * AU_KM
 R_SUN_KM = 695_700.0
 #: Nominal solar mass parameter GM, km^3/s^2 (IAU 2015 Resolution B3).
 GM_SUN_KM3_S2 = 1.3271244e11
-DAY_S = 86_400.0
 
 
 # --- orbit --------------------------------------------------------------------------------

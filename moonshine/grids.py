@@ -35,6 +35,11 @@ def unit_vectors(lat_rad, lon_rad):
     return np.stack([cl * np.cos(lon_rad), cl * np.sin(lon_rad), np.sin(lat_rad)], axis=-1)
 
 
+def normalized(v):
+    """``v / |v|`` along the last axis (directions from position differences)."""
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
 def _edge_weights(i, j, solid_angle):
     """Prior weight of the difference between pixels i and j: inverse of their mean area.
 

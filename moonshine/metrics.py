@@ -9,6 +9,8 @@ import numpy as np
 from scipy.ndimage import gaussian_filter
 
 DEFAULT_COVERAGE_THRESHOLD = 1e-3
+#: That rule in words (``metrics.json``'s ``coverage_threshold``).
+COVERAGE_RULE = "coverage > 1e-3 of its maximum"
 
 
 def coverage_mask(coverage, threshold=DEFAULT_COVERAGE_THRESHOLD):

@@ -93,8 +93,8 @@ def extends(name, version):
 
 
 def get_stage(kind, name):
-    """The stage ``name`` as run by experiments of ``kind`` (None if not built)."""
-    return STAGES.get((kind, name)) or STAGES.get((None, name))
+    """The stage ``name`` as run by experiments of ``kind``."""
+    return STAGES.get((kind, name)) or STAGES[(None, name)]
 
 
 class Inputs:
@@ -152,18 +152,15 @@ def register_stages():
 
 
 def plan(exp, cache):
-    """Keys, paths and cache status for every built stage of the experiment's chain.
+    """Keys, paths and cache status for every stage of the experiment's chain.
 
     Returns a list of dicts with ``name``, ``key``, ``path``, ``status`` (``hit``,
-    ``miss``, ``corrupt``, or ``not built`` for stages that do not exist yet).
+    ``miss`` or ``corrupt``).
     """
     register_stages()
     keys, rows = {}, []
     for name in CHAINS[exp.kind]:
         st = get_stage(exp.kind, name)
-        if st is None or any(u not in keys for u in st.upstream):
-            rows.append({"name": name, "key": None, "path": None, "status": "not built"})
-            continue
         key = stage_key(name, st.version, st.fields(exp), {u: keys[u] for u in st.upstream})
         keys[name] = key
         if name in RESULT_STAGES:
@@ -197,7 +194,7 @@ def run(exp, cache_dir, until=None, force=False, progress=None, summary=None, ex
     """Run the experiment's stages up to ``until``; return per-stage records.
 
     Each record: name, status before running (hit/miss/...), seconds, path.
-    ``summary(name, path)`` is called after each stage (for the CLI's report).
+    ``summary(record)`` is called after each stage (for the CLI's report).
     """
     from .executor import LocalExecutor
     from .inference.operators import close_files
@@ -211,13 +208,10 @@ def run(exp, cache_dir, until=None, force=False, progress=None, summary=None, ex
 
         check_replaceable(results_dir(exp), exp.name, cache_dir)  # before the work, not after
     rows = [r for r in plan(exp, cache) if r["name"] in names]
-    keys = {r["name"]: r["key"] for r in rows if r["key"]}
+    keys = {r["name"]: r["key"] for r in rows}
     paths, records = {}, []
     for row in rows:
         name = row["name"]
-        if row["status"] == "not built":
-            records.append({**row, "seconds": 0.0})
-            continue
         st = get_stage(exp.kind, name)
         log.info("%s: %s (key %s)%s", name, row["status"], row["key"][:16],
                  ", --force" if force else "")

@@ -311,7 +311,7 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
     t1 = time.perf_counter()
     psnr = exp.noise.levels[0]
     y_clean = A @ x_true
-    sigma = float(np.max(np.abs(y_clean)) / 10 ** (psnr / 20.0))
+    sigma = float(S.noise_sigma(y_clean[None], psnr)[0])
     unit = "nights" if nights else "times"
     night_ids = np.unique(bins[bins >= 0])
     blocks = [np.flatnonzero(bins == b) for b in night_ids]

@@ -163,7 +163,7 @@ def visibility_figure(path, grid, x_true, rows, labels):
     return _save(fig, path)
 
 
-def clouds_figure(path, grid, cover_bins, x_mean, x_variants, runs, variants, seen,
+def clouds_figure(path, grid, cover_bins, x_mean, x_variants, runs, variants,
                   uniform_psnr_db=None):
     """Fig. 6: two nights' cloud cover, the mean-cloud truth and the three reconstructions;
     ``uniform_psnr_db``, the uniform fit to the cloudy data, is named in the suptitle."""

@@ -31,6 +31,7 @@ from moonshine.config import Sculpture
 from moonshine.grids import coarsen, make_grid, unit_vectors
 from moonshine.inference import accumulate, gaussian_posterior, gaussian_precision, row_chunks
 from moonshine.inference import sparse_map as _sparse_map
+from moonshine.metrics import pearson_r, psnr_db
 from moonshine.transport import sculpture as sc
 
 # --- spectra ---------------------------------------------------------------------------
@@ -105,20 +106,6 @@ def sky_lighting(grid, sun_lat_deg=35.0, sun_lon_deg=40.0, sun_radius_deg=8.0,
     sun = unit_vectors(np.radians(sun_lat_deg), np.radians(sun_lon_deg))
     val = np.where(w @ sun > np.cos(np.radians(sun_radius_deg)), sun_radiance, val)
     return coarsen(val * fine.solid_angle, parent, grid.n_pix) / grid.solid_angle
-
-
-# --- metrics of a reconstruction -------------------------------------------------------
-
-
-def psnr_db(x_hat, x_true):
-    """``10 log10(max(x_true)**2 / mean((x_hat - x_true)**2))``, dB."""
-    mse = float(np.mean((np.asarray(x_hat) - x_true) ** 2))
-    return float(10 * np.log10(np.max(x_true) ** 2 / mse)) if mse > 0 else float("inf")
-
-
-def pearson_r(x_hat, x_true):
-    """Pearson correlation of two maps."""
-    return float(np.corrcoef(np.ravel(x_hat), np.ravel(x_true))[0, 1])
 
 
 # --- the experiment --------------------------------------------------------------------
@@ -203,7 +190,8 @@ def evaluate(section, psnr_db_list, seed):
                 x_hat[(name, float(level), prior)] = xh
                 recon.append({
                     "scene": name, "noise_psnr_db": float(level), "prior": prior,
-                    "psnr_db": psnr_db(xh, x_true), "pearson_r": pearson_r(xh, x_true),
+                    "psnr_db": psnr_db(xh, x_true, peak=np.max(x_true)),
+                    "pearson_r": pearson_r(xh, x_true),
                     "snr_db": float(20 * np.log10(clean[name].max() / sigma)),
                     "sigma": float(sigma), **info, "seconds": dt,
                 })

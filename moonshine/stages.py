@@ -1,7 +1,10 @@
 """The stage functions: each reads its config section and upstream files, writes datasets.
 
-Physics lives in the modules named for it; these functions only move arrays
-between the config, those modules and the stage files (DESIGN.md, "Data flow").
+Physics lives in the modules named for it; these functions mostly move arrays between
+the config, those modules and the stage files (DESIGN.md, "Data flow").  Kept here, as
+the glue between stages: which Earth points are sunlit and seen from the Moon, the
+surface pilot and cloud covariance of the marginalized solve, the uniform fit, and the
+publication of results (figures, FITS, ``metrics.json``).
 """
 
 import json
@@ -11,12 +14,20 @@ import numpy as np
 
 from . import ephemeris, observability
 from .config import time_offsets
+from .constants import DAY_S, EARTH_RADIUS_KM
+from .metrics import COVERAGE_RULE
 from .pipeline import stage
 
 #: Night bins: a gap of more than this many time steps starts a new night; for
 #: explicit time lists (no step) a gap of more than 6 hours does.
 NIGHT_GAP_STEPS = 1.5
 NIGHT_GAP_DEFAULT_DAYS = 0.25
+
+
+def night_gap_days(exp):
+    """The gap between observable instants, days, that starts a new night (bin)."""
+    step = exp.time.step_s
+    return NIGHT_GAP_STEPS * step / DAY_S if step else NIGHT_GAP_DEFAULT_DAYS
 
 
 def _target(exp):
@@ -61,9 +72,8 @@ def observability_stage(ctx, out):
         lim.min_target_altitude_deg, lim.max_sun_altitude_deg, lim.max_illuminated_fraction,
         horizon=horizon)
     mask = reason == 0
-    step = exp.time.step_s
-    gap = NIGHT_GAP_STEPS * step / 86400.0 if step else NIGHT_GAP_DEFAULT_DAYS
     site = eph["site"][:] if "site" in eph else None
+    gap = night_gap_days(exp)
     bins = observability.night_bins(eph["jd_tt"][:], mask, gap, site)
     out["mask"] = mask
     out["reason"] = reason
@@ -82,10 +92,6 @@ def observability_stage(ctx, out):
 # --- transfer -----------------------------------------------------------------------
 
 ROW_CHUNK = 1024
-
-
-def _unit(v):
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
 def _create_A(out, n_rows, n_pix, dtype):
@@ -199,7 +205,7 @@ def noise_sigma(y_clean, psnr_db):
     return np.max(np.abs(y_clean), axis=1) / 10 ** (psnr_db / 20.0)
 
 
-def _noisy(y_clean, levels, seed, stream=0):
+def noisy_levels(y_clean, levels, seed, stream=0):
     """Noisy copies ``(levels, bands, obs)`` of ``y_clean`` and their sigmas, seeded per level."""
     y_all = np.empty((len(levels),) + y_clean.shape)
     sigma_all = np.empty((len(levels), y_clean.shape[0]))
@@ -217,7 +223,7 @@ def observe_stage(ctx, out):
     x_bins = sc["x_bins"][:] if "x_bins" in sc else None
     y_clean = _clean_signal(tr["A"], sc["x_true"][:], x_bins, tr["bin"][:])
     levels = exp.noise.levels
-    y_all, sigma_all = _noisy(y_clean, levels, exp.noise.seed)
+    y_all, sigma_all = noisy_levels(y_clean, levels, exp.noise.seed)
     out["y_clean"] = y_clean
     out["y"] = y_all[0]
     out["sigma"] = sigma_all[0]
@@ -227,8 +233,8 @@ def observe_stage(ctx, out):
         # The cloud baseline (Fig. 6d): the same times observed with the mean-cloud map.
         y_mean = _clean_signal(tr["A"], sc["x_true"][:])
         out["y_mean_clean"] = y_mean
-        out["y_mean_levels"], out["sigma_mean_levels"] = _noisy(y_mean, levels, exp.noise.seed,
-                                                                stream=1)
+        out["y_mean_levels"], out["sigma_mean_levels"] = noisy_levels(
+            y_mean, levels, exp.noise.seed, stream=1)
         out["bin_day"] = sc["bin_day"][:]  # when each night was observed: timing, not truth
     out.attrs["psnr_db"] = levels
     out.attrs["summary"] = (f"{y_clean.shape[1]} observations x {y_clean.shape[0]} band(s) at "
@@ -311,7 +317,7 @@ def _solve(ne, grid, rec, tick):
     g = gaussian(ne, Q, rec.strength)
     if streamed:
         diag = {"gaussian_strength": g.strength, "solver": "matrix-free CG",
-                "strength_method": "evidence fixed point (stochastic trace)"}
+                "strength_method": g.strength_method}
     else:
         diag = {"gaussian_strength": g.strength,
                 "strength_method": "type-II maximum likelihood (evidence)"
@@ -678,7 +684,7 @@ def sunlit_and_seen_from_moon(grid, sun_km, moon_km, earth_rot):
     centre stands in for the disk (it spans 0.5 degrees from the Earth).
     """
     n = grid.normals @ earth_rot.T  # body-fixed -> GCRS
-    p = n * ephemeris.RADIUS_KM["earth"]
+    p = n * EARTH_RADIUS_KM
     to_moon = moon_km - p
     cos_moon = np.sum(n * to_moon, 1) / np.linalg.norm(to_moon, axis=1)
     cos_sun = n @ (sun_km / np.linalg.norm(sun_km))
@@ -851,7 +857,7 @@ def report_stage(ctx, out):
                "n_observations": int(tr["A"].shape[0]), "n_pixels": int(grid.n_pix),
                "n_pixels_seen": int(np.sum(coverage > 0)),
                "n_pixels_scored": int(seen.sum()),
-               "coverage_threshold": "coverage > 1e-3 of its maximum",
+               "coverage_threshold": COVERAGE_RULE,
                "n_nights": int(ctx.inputs["observability"].attrs["n_nights"]),
                "prior": exp.reconstruction.prior,
                "strength_method": diags[0]["strength_method"],
@@ -884,7 +890,7 @@ def report_stage(ctx, out):
 
                 plots.clouds_figure(tmp / "figures" / "clouds.png", grid, sc["cover_bins"][:],
                                     x_true[0], rc["x_hat_variants"][:, 0, 0], runs,
-                                    json.loads(rc.attrs["variants"]), seen,
+                                    json.loads(rc.attrs["variants"]),
                                     metrics["uniform_fit"]["psnr_db"])
         bar.update()
         with h5py.File(tmp / "reconstruction.h5", "w") as f:
@@ -912,11 +918,8 @@ def report_stage(ctx, out):
 def _sha256(path):
     import hashlib
 
-    h = hashlib.sha256()
     with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def provenance(exp):

@@ -32,6 +32,7 @@ import numpy as np
 from . import exoplanet as X
 from . import stages as S
 from . import stages_planet as P
+from .constants import RADIUS_KM
 from .pipeline import STAGES, Stage
 
 KIND = "planet"
@@ -67,8 +68,6 @@ def spin_of(exp, first_jd):
 
 
 def radius_km(exp):
-    from .ephemeris import RADIUS_KM
-
     return RADIUS_KM[exp.target.body]
 
 
@@ -164,8 +163,7 @@ def exo_observability_stage(ctx, out):
     exp, eph = ctx.exp, ctx.inputs["ephemeris"]
     behind = eph["occulted"][:]
     mask = ~behind
-    step = exp.time.step_s
-    gap = S.NIGHT_GAP_STEPS * step / 86400.0 if step else S.NIGHT_GAP_DEFAULT_DAYS
+    gap = S.night_gap_days(exp)
     bins = night_bins(eph["jd_tt"][:], mask, gap)
     out["mask"] = mask
     out["reason"] = np.where(mask, 0, BEHIND_STAR).astype(np.int8)

@@ -44,6 +44,9 @@ import numpy as np
 
 from . import ephemeris, photometry
 from . import stages as S
+from .constants import RADIUS_KM
+from .grids import normalized
+from .metrics import COVERAGE_RULE
 from .pipeline import STAGES, Stage, extends, stage
 
 KIND = ("planet",)
@@ -205,17 +208,6 @@ def samplings(exp):
     return exp.target.sampling or [Sampling(kind="all")]
 
 
-def realizations(exp):
-    """How many independent repeats of the simulated experiment to run (``noise.realizations``)."""
-    k = exp.noise.realizations
-    if k > 1 and exp.observations is not None:
-        raise ValueError("noise.realizations > 1 repeats a simulation: it does not apply to "
-                         "observations.file")
-    if k > 1 and exp.target.orbit is not None:
-        raise ValueError("noise.realizations > 1 is not supported for exoplanet experiments")
-    return k
-
-
 def _lon_lat_deg(v):
     return (np.degrees(np.arctan2(v[:, 1], v[:, 0])),
             np.degrees(np.arcsin(np.clip(v[:, 2], -1.0, 1.0))))
@@ -235,8 +227,8 @@ def _write_rows(ctx, out, eph, idx, grid, factor):
     rot, pos = eph[f"{body}_rot"][:][idx], eph[f"{body}_km"][:][idx]
     to_sun, to_obs = eph[f"sun_from_{body}_km"][:][idx], eph["observer_km"][:][idx] - pos
     # GCRS -> body-fixed is the transpose of the stored body-fixed -> GCRS rotation.
-    s_bf = np.einsum("nji,nj->ni", rot, S._unit(to_sun))
-    o_bf = np.einsum("nji,nj->ni", rot, S._unit(to_obs))
+    s_bf = np.einsum("nji,nj->ni", rot, normalized(to_sun))
+    o_bf = np.einsum("nji,nj->ni", rot, normalized(to_obs))
     model = get_brdf(brdf.model, **brdf.params)
     A = S._create_A(out, len(idx), grid.n_pix, np.float64)
     coverage = np.zeros(grid.n_pix)
@@ -245,7 +237,7 @@ def _write_rows(ctx, out, eph, idx, grid, factor):
         sl = slice(lo, min(lo + S.ROW_CHUNK, len(idx)))
         rows = factor[sl, None] * planet_matrix(
             s_bf[sl], o_bf[sl], np.linalg.norm(to_sun[sl], axis=1),
-            np.linalg.norm(to_obs[sl], axis=1), grid, ephemeris.RADIUS_KM[body], model,
+            np.linalg.norm(to_obs[sl], axis=1), grid, RADIUS_KM[body], model,
             supersample=exp.grid.supersample)
         A[sl] = rows
         coverage += rows.sum(axis=0)
@@ -263,7 +255,7 @@ def planet_transfer_stage(ctx, out):
     grid = exp.grid.build()
     plausible = np.flatnonzero(obs["mask"][:])
     S.observability.require_observable(obs.attrs, len(plausible), exp)
-    n_real = realizations(exp)
+    n_real = exp.noise.realizations
     # One entry per (sampling, realization), sampling-major: entry 0 is the first
     # sampling's realization 0 (the single-realization experiment).
     entries = [(i, j, s) for i, s in enumerate(samplings(exp)) for j in range(n_real)]
@@ -679,7 +671,7 @@ def planet_report_stage(ctx, out):
         metrics["bands"] = first["bands"]
     metrics.update(
         n_pixels=int(grid.n_pix), n_plausible=int(tr.attrs["n_plausible"]),
-        n_rows_A=int(A.shape[0]), coverage_threshold="coverage > 1e-3 of its maximum",
+        n_rows_A=int(A.shape[0]), coverage_threshold=COVERAGE_RULE,
         prior=exp.reconstruction.prior, strength_method=diags[0][0]["strength_method"],
         phase_correction=exp.target.phase_correction, observations_mode=ob.attrs["mode"],
         profile_latitudes_deg=list(PROFILE_LAT_DEG), seconds=seconds,

@@ -121,13 +121,10 @@ def rim_observe_stage(ctx, out):
     out.attrs["realizations"] = n_real
     if n_real == 1:
         return
-    if "y_mean_levels" in out:
-        raise ValueError("noise.realizations > 1 does not apply to a scene with clouds")
-    y_clean, sigma = out["y_clean"][:], out["sigma_levels"][:]
-    out["y_realizations"] = np.stack([
-        np.stack([y_clean + np.random.default_rng([exp.noise.seed, k, j]).standard_normal(
-            y_clean.shape) * sigma[k][:, None] for k in range(len(sigma))])
-        for j in range(1, n_real)])  # (realizations - 1, levels, bands, observations)
+    y_clean = out["y_clean"][:]
+    out["y_realizations"] = np.stack([  # (realizations - 1, levels, bands, observations)
+        S.noisy_levels(y_clean, exp.noise.levels, exp.noise.seed, stream=j)[0]
+        for j in range(1, n_real)])
     out.attrs["summary"] = out.attrs["summary"] + f", {n_real} realizations"
 
 
@@ -141,8 +138,6 @@ def rim_reconstruct_stage(ctx, out):
     if "y_realizations" not in ob:
         return
     exp = ctx.exp
-    if exp.reconstruction.marginalize is not None:
-        raise ValueError("noise.realizations > 1 does not apply to marginalized reconstructions")
     y_r = ob["y_realizations"][:]
     n_more, n_levels = y_r.shape[:2]
     sigma = np.tile(ob["sigma_levels"][:], (n_more, 1))

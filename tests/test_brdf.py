@@ -54,20 +54,25 @@ def test_hapke_reciprocity(theta_bar_deg):
     np.testing.assert_allclose(f1, f2, rtol=1e-12)
 
 
+def hapke_r_smooth(mu0, mu, g, w, b0, h, xi):
+    """VALIDATION.md's r(i, e, g) of Hapke (1981, 1986) with the H function of Hapke
+    (2002, eq. 13) and one Henyey-Greenstein lobe, written out independently."""
+    B = b0 / (1 + math.tan(g / 2) / h)
+    p = (1 - xi**2) / (1 + 2 * xi * math.cos(g) + xi**2) ** 1.5
+    r0 = (1 - math.sqrt(1 - w)) / (1 + math.sqrt(1 - w))
+
+    def H(x):
+        return 1 / (1 - w * x * (r0 + (1 - 2 * r0 * x) / 2 * math.log((1 + x) / x)))
+
+    return w / (4 * math.pi) * mu0 / (mu0 + mu) * ((1 + B) * p + H(mu0) * H(mu) - 1)
+
+
 def test_hapke_smooth_matches_formula_written_out():
     """Without roughness, VALIDATION.md's r(i, e, g) over cos_i, coded here independently."""
     w, b0, h, xi = 0.3, 1.5, 0.05, -0.25
     ci, ce, cg = random_geometry(50, seed=3)
     for mu0, mu, c in zip(ci, ce, cg, strict=True):
-        g = math.acos(c)
-        B = b0 / (1 + math.tan(g / 2) / h)
-        p = (1 - xi**2) / (1 + 2 * xi * math.cos(g) + xi**2) ** 1.5
-        r0 = (1 - math.sqrt(1 - w)) / (1 + math.sqrt(1 - w))
-
-        def H(x, r0=r0):
-            return 1 / (1 - w * x * (r0 + (1 - 2 * r0 * x) / 2 * math.log((1 + x) / x)))
-
-        r = w / (4 * math.pi) * mu0 / (mu0 + mu) * ((1 + B) * p + H(mu0) * H(mu) - 1)
+        r = hapke_r_smooth(mu0, mu, math.acos(c), w, b0, h, xi)
         got = float(hapke(mu0, mu, c, w=w, b0=b0, h=h, xi=xi, theta_bar_deg=0.0))
         assert got == pytest.approx(r / mu0, rel=1e-12)
 
@@ -236,3 +241,108 @@ def test_h_inverse_pair_is_h_function(w):
     dx, dy = _h_inverse_pairs(x, y, w)
     np.testing.assert_allclose(dx, 1 / h_function(x, w), rtol=2e-15)
     np.testing.assert_allclose(dy, 1 / h_function(y, w), rtol=2e-15)
+
+
+# --- Hapke (1984) macroscopic roughness, written out from the published equations ------
+
+
+def hapke1984_rough(i, e, psi, theta_bar):
+    """Hapke (1984), Icarus 59, 41, eqs. 46-51 (Hapke 2012, "Theory of Reflectance and
+    Emittance Spectroscopy", 2nd ed., eqs. 12.45-12.54): ``(mu0_e, mu_e, S)`` for the
+    incidence and emission angles ``i``, ``e``, the azimuth ``psi`` between the planes
+    of incidence and emission (``psi = 0``: source and detector on the same side,
+    ``g = |i - e|``) and the mean slope ``theta_bar``, all in radians.
+
+    chi = 1/sqrt(1 + pi tan^2 tb), E1(x) = exp(-(2/pi) cot tb cot x),
+    E2(x) = exp(-(1/pi) cot^2 tb cot^2 x), eta(x) = chi [cos x + sin x tan tb
+    E2(x)/(2 - E1(x))], f(psi) = exp(-2 tan(psi/2)).  For i <= e:
+      mu0_e = chi [cos i + sin i tan tb (cos psi E2(e) + sin^2(psi/2) E2(i)) / D],
+      mu_e  = chi [cos e + sin e tan tb (E2(e) - sin^2(psi/2) E2(i)) / D],
+      D = 2 - E1(e) - (psi/pi) E1(i),
+      S = mu_e/eta(e) cos i/eta(i) chi / (1 - f + f chi cos i/eta(i));
+    for e <= i:
+      mu0_e = chi [cos i + sin i tan tb (E2(i) - sin^2(psi/2) E2(e)) / D'],
+      mu_e  = chi [cos e + sin e tan tb (cos psi E2(i) + sin^2(psi/2) E2(e)) / D'],
+      D' = 2 - E1(i) - (psi/pi) E1(e),
+      S = mu_e/eta(e) cos i/eta(i) chi / (1 - f + f chi cos e/eta(e)).
+    """
+    tt = math.tan(theta_bar)
+    chi = 1 / math.sqrt(1 + math.pi * tt**2)
+
+    def E1(x):
+        return math.exp(-2 / (math.pi * tt * math.tan(x)))
+
+    def E2(x):
+        return math.exp(-1 / (math.pi * tt**2 * math.tan(x) ** 2))
+
+    def eta(x):
+        return chi * (math.cos(x) + math.sin(x) * tt * E2(x) / (2 - E1(x)))
+
+    f = math.exp(-2 * math.tan(psi / 2))
+    s2 = math.sin(psi / 2) ** 2
+    if i <= e:
+        D = 2 - E1(e) - psi / math.pi * E1(i)
+        mu0_e = chi * (math.cos(i) + math.sin(i) * tt * (math.cos(psi) * E2(e) + s2 * E2(i)) / D)
+        mu_e = chi * (math.cos(e) + math.sin(e) * tt * (E2(e) - s2 * E2(i)) / D)
+        last = math.cos(i) / eta(i)
+    else:
+        D = 2 - E1(i) - psi / math.pi * E1(e)
+        mu0_e = chi * (math.cos(i) + math.sin(i) * tt * (E2(i) - s2 * E2(e)) / D)
+        mu_e = chi * (math.cos(e) + math.sin(e) * tt * (math.cos(psi) * E2(i) + s2 * E2(e)) / D)
+        last = math.cos(e) / eta(e)
+    S = mu_e / eta(e) * math.cos(i) / eta(i) * chi / (1 - f + f * chi * last)
+    return mu0_e, mu_e, S
+
+
+def rough_geometry(n=50, seed=13):
+    """(i, e, psi) in radians: i, e in 1-89 deg, half with i < e and half with i > e,
+    psi over [0, pi]; and cos g = cos i cos e + sin i sin e cos psi (Hapke 1984)."""
+    rng = np.random.default_rng(seed)
+    a, b = np.radians(rng.uniform(1, 89, n)), np.radians(rng.uniform(1, 89, n))
+    i = np.where(np.arange(n) % 2 == 0, np.minimum(a, b), np.maximum(a, b))
+    e = np.where(np.arange(n) % 2 == 0, np.maximum(a, b), np.minimum(a, b))
+    psi = rng.uniform(0, np.pi, n)
+    return i, e, psi, np.cos(i) * np.cos(e) + np.sin(i) * np.sin(e) * np.cos(psi)
+
+
+@pytest.mark.parametrize("theta_bar_deg", [10.0, HAPKE_MOON["theta_bar_deg"], 40.0])
+def test_roughness_matches_hapke_1984_written_out(theta_bar_deg):
+    """roughness_core's effective cosines and S = s_over_mu0 cos i against Hapke's (1984)
+    eqs. 46-51 coded above from the paper, in both cases i < e and i > e."""
+    tb = math.radians(theta_bar_deg)
+    i, e, psi, cg = rough_geometry()
+    assert (i < e).sum() == (i > e).sum() == 25
+    for k in range(len(i)):
+        m0, m1, s_over_mu0 = brdf.roughness_core(math.cos(i[k]), math.cos(e[k]), cg[k],
+                                                 math.tan(tb))
+        expect = hapke1984_rough(i[k], e[k], psi[k], tb)
+        assert (m0, m1, s_over_mu0 * math.cos(i[k])) == pytest.approx(expect, rel=1e-10)
+
+
+def test_roughness_hapke_1984_at_psi_zero_and_pi():
+    """The end points psi = 0 (f = 1, g = |i - e|) and psi = pi (f = 0, g = i + e); psi
+    is recovered from cos g, which costs the code ~1e-8 there."""
+    tb = math.radians(HAPKE_MOON["theta_bar_deg"])
+    for i, e in [(0.3, 1.2), (1.2, 0.3), (0.9, 1.4), (1.45, 0.6)]:
+        for psi, g in [(0.0, abs(i - e)), (math.pi, i + e)]:
+            got = brdf.roughness_core(math.cos(i), math.cos(e), math.cos(g), math.tan(tb))
+            expect = hapke1984_rough(i, e, psi, tb)
+            assert (got[0], got[1], got[2] * math.cos(i)) == pytest.approx(expect, rel=1e-6)
+
+
+@pytest.mark.parametrize("params", [HAPKE_MOON,
+                                    {"w": 0.6, "b0": 0.8, "h": 0.15, "xi": 0.2,
+                                     "theta_bar_deg": 35.0}])
+def test_rough_hapke_brdf_matches_hapke_1984_written_out(params):
+    """Hapke (1984) eq. 52 (Hapke 2012, eq. 12.55): r_R(i, e, g) = r(mu0_e, mu_e, g)
+    S(i, e, psi), the smooth r evaluated at the effective cosines (in mu0/(mu0 + mu) and
+    both H functions) at the true phase angle g; the BRDF is r_R / cos i."""
+    args = (params["w"], params["b0"], params["h"], params["xi"])
+    tb = math.radians(params["theta_bar_deg"])
+    i, e, psi, cg = rough_geometry(seed=21)
+    got = hapke(np.cos(i), np.cos(e), cg, **params)
+    for k in range(len(i)):
+        mu0_e, mu_e, S = hapke1984_rough(i[k], e[k], psi[k], tb)
+        g = math.acos(cg[k])
+        r_R = hapke_r_smooth(mu0_e, mu_e, g, *args) * S
+        assert got[k] == pytest.approx(r_R / math.cos(i[k]), rel=1e-10)

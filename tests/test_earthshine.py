@@ -328,14 +328,80 @@ def test_sub_earth_point_sees_lambert_phase_law():
     assert rel_err(HealpixGrid(16), 4) < 5e-5
 
 
-def test_earthshine_to_moonlight_ratio_near_quarter():
-    """Earthshine / sunlit radiance ~ 1e-4 (VALIDATION.md; Goode et al. 2001), Earth albedo 0.3."""
+def lambert_earth_light(alpha, eps):
+    """``(E, delta)`` for a Lambert sphere of radius R, albedo 1, at phase angle ``alpha``
+    seen from distance ``d = R / eps``: the irradiance ``E`` (in units of the solar
+    flux at the sphere) on a plane facing it, and the offset ``delta`` (in units of R)
+    of its photocentre from its centre, toward the Sun, across the line of sight.
+
+    Derived here.  Observer on +z, Sun at ``(sin a, 0, cos a)``, surface normal
+    ``n = (cos b sin p, sin b, cos b cos p)``, ``dOmega = cos b db dp``; the lit and
+    visible part is ``a - pi/2 < p < pi/2``, the radiance ``cos_sun / pi``, and:
+      int cos_sun n_z dOmega = (2/3) [sin a + (pi - a) cos a]  (Lambert's law, 2/3 pi Phi),
+      int cos_sun n_x n_z dOmega = (pi/8) sin a (1 + cos a)  (the photocentre),
+      int cos_sun (3 n_z^2 - 1) dOmega = (pi/8) (3 cos a - 1) (1 + cos a),
+    the last for the finite distance: ``cos_emit / r^2`` along the line of sight is
+    ``(n_z + eps (3 n_z^2 - 1)) / d^2`` to first order in ``eps`` (it vanishes on the
+    limb, so the limb's shift is of second order).  So, to ``O(eps^2)``,
+    ``E = eps^2 (2/3) [Phi(a) + (3 eps / 16) (3 cos a - 1) (1 + cos a)]`` and
+    ``delta = (3 pi / 16) sin a (1 + cos a) / (sin a + (pi - a) cos a)`` (0.59 at
+    quarter phase).
+    """
+    ca, sa = math.cos(alpha), math.sin(alpha)
+    E = eps**2 * 2 / 3 * (_lambert_phase(alpha) + 3 * eps / 16 * (3 * ca - 1) * (1 + ca))
+    return E, 3 * math.pi / 16 * sa * (1 + ca) / (sa + (math.pi - alpha) * ca)
+
+
+@pytest.mark.parametrize("params,rtol", [(None, 1e-2), ({"b0": 0.0}, 1e-3)])
+def test_earthshine_to_moonlight_ratio_near_quarter(params, rtol):
+    """Earthshine over sunlit radiance at first quarter for a uniform Lambert Earth of
+    albedo 0.3 (the Earth's Bond albedo, Goode et al. 2001), against a closed form.
+
+    Seen from the dark point (at d = 60 R_E) the Earth is a 1.9 deg half-lit disk.  Its
+    irradiance on the point's surface is linear in the point's normal m: ``m . V`` with
+    ``V`` the light vector (integral of radiance times direction), of length
+    ``F_sun A E`` and pointing at the photocentre (:func:`lambert_earth_light`, from
+    Lambert's law).  The lunar BRDF varies across the disk, so the earthshine radiance
+    ``F_sun A E cos_inc f(cos_inc, cos_obs, g)``, with both cosines and ``g`` taken
+    toward the photocentre, errs at second order in R_E/d, over the scale on which f
+    varies.  The observer is on the Earth, so g is within 2 deg of 0, where the
+    opposition surge (width h = 0.07, 4 deg) is not wide against the disk: ``B(g)``
+    falls by up to 16% across the lit disk (g = 0.4-1.5 deg), and the point source
+    misses 0.6% of the Moon's earthshine (1e-2 asserted); without the surge
+    (``b0 = 0``) the closed form holds to 4e-4 (1e-3 asserted).  The sunlit radiance is
+    ``F_sun cos_i f``.  VALIDATION.md: the Moon's ratio is roughly 1e-4 (3e-5..3e-4
+    asserted; 5.8e-5 here).
+    """
     day = find_elongation(90.0)
     sun, moon, obs, erot, mrot = synthetic([day])
-    dark = es.earthshine_matrix(sun, moon, obs, erot, mrot, LatLonGrid(75, 30), [0.0], [-60.0])[0]
-    bright = es.sunlit_radiance(sun, moon, obs, mrot, [0.0], [60.0])
-    ratio = float(dark[0] @ np.full(dark.shape[1], 0.3)) / float(bright[0, 0])
-    assert 1e-5 < ratio < 1e-3
+    grid = LatLonGrid(75, 30)
+    dark = es.earthshine_matrix(sun, moon, obs, erot, mrot, grid, [0.0], [-60.0],
+                                hapke_params=params, supersample=4)[0]
+    bright = es.sunlit_radiance(sun, moon, obs, mrot, [0.0], [60.0], hapke_params=params)
+    ratio = 0.3 * float(dark[0].sum()) / float(bright[0, 0])
+
+    def point(lon_deg):
+        lon = math.radians(lon_deg)
+        m = mrot[0] @ np.array([math.cos(lon), math.sin(lon), 0.0])
+        q = moon[0] + R_M * m
+        return m, q, _unit(obs[0] - q)
+
+    m, q, o = point(-60.0)
+    d, s_hat, to_earth = np.linalg.norm(q), _unit(sun[0]), _unit(-q)
+    E, delta = lambert_earth_light(math.acos(float(s_hat @ q) / d), R_E / d)
+    across = _unit(s_hat - (s_hat @ to_earth) * to_earth)
+    v = _unit(to_earth + R_E / d * delta * across)  # toward the photocentre
+    cos_inc = float(m @ v)
+    F_earth = 1361.0 * (AU / np.linalg.norm(sun[0])) ** 2
+    L_es = 0.3 * F_earth * E * cos_inc * float(hapke(cos_inc, float(m @ o), float(v @ o),
+                                                     **(params or {})))
+    m, q, o = point(60.0)
+    s = _unit(sun[0] - q)
+    L_sun = (1361.0 * (AU / np.linalg.norm(sun[0] - q)) ** 2 * float(m @ s)
+             * float(hapke(float(m @ s), float(m @ o), float(s @ o), **(params or {}))))
+    assert ratio == pytest.approx(L_es / L_sun, rel=rtol)
+    if params is None:  # the Moon's parameters
+        assert 3e-5 < ratio < 3e-4
 
 
 def test_chunks_progress_dtype(month):

@@ -179,6 +179,82 @@ def test_mars_sub_earth_longitude_matches_rotation_formula():
     assert shift > 1.0 and shift < 2.0
 
 
+def _formula_angles_moon(jd_tdb):
+    """VALIDATION.md's IAU 2009 Moon model (Archinal et al. 2011, Table 2), written out."""
+    d = jd_tdb - 2451545.0
+    T = d / 36525.0
+    s = lambda x: np.sin(np.radians(x))
+    c = lambda x: np.cos(np.radians(x))
+    E1, E2, E3 = 125.045 - 0.0529921 * d, 250.089 - 0.1059842 * d, 260.008 + 13.0120009 * d
+    E4, E5, E6 = 176.625 + 13.3407154 * d, 357.529 + 0.9856003 * d, 311.589 + 26.4057084 * d
+    E7, E8, E9 = 134.963 + 13.0649930 * d, 276.617 + 0.3287146 * d, 34.226 + 1.7484877 * d
+    E10, E11, E12 = 15.134 - 0.1589763 * d, 119.743 + 0.0036096 * d, 239.961 + 0.1643573 * d
+    E13 = 25.053 + 12.9590088 * d
+    alpha0 = (269.9949 + 0.0031 * T - 3.8787 * s(E1) - 0.1204 * s(E2) + 0.0700 * s(E3)
+              - 0.0172 * s(E4) + 0.0072 * s(E6) - 0.0052 * s(E10) + 0.0043 * s(E13))
+    delta0 = (66.5392 + 0.0130 * T + 1.5419 * c(E1) + 0.0239 * c(E2) - 0.0278 * c(E3)
+              + 0.0068 * c(E4) - 0.0029 * c(E6) + 0.0009 * c(E7) + 0.0008 * c(E10)
+              - 0.0009 * c(E13))
+    W = (38.3213 + 13.17635815 * d - 1.4e-12 * d**2 + 3.5610 * s(E1) + 0.1208 * s(E2)
+         - 0.0642 * s(E3) + 0.0158 * s(E4) + 0.0252 * s(E5) - 0.0066 * s(E6) - 0.0047 * s(E7)
+         - 0.0046 * s(E8) + 0.0028 * s(E9) + 0.0052 * s(E10) + 0.0040 * s(E11)
+         + 0.0019 * s(E12) - 0.0044 * s(E13))
+    return alpha0, delta0, W
+
+
+@pytest.mark.filterwarnings("ignore:ERFA function")  # UTC before 1960: TDB - TT needs UT
+def test_moon_sub_earth_point_matches_rotation_formula():
+    """The sub-Earth longitude and latitude from ``moon_rot`` against the IAU 2009 formula
+    written out above, 40 dates 1900-2050, evaluated at d = TDB (from astropy's time
+    scales, not Skyfield's) minus the light-time |moon_km| / c.  Measured 6e-9 deg; the
+    limit 1e-7 deg catches the 0.0040 sin E11 term's sign (>= 4.6e-4 deg), W without the
+    light-time (2e-4 deg), TT for TDB (up to 2.5e-7 deg) and UTC for TDB (0.01 deg)."""
+    from astropy.time import Time
+
+    rng = np.random.default_rng(11)
+    t_astropy = Time(np.sort(2415020.5 + rng.uniform(0.0, 150 * 365.25, 40)), format="jd",
+                     scale="tt")
+    ts = E.timescale()
+    # One date at a time: compute's Earth-rotation grid would span the whole 150 years.
+    out = [E.compute(ts.from_astropy(t_astropy[i:i + 1]), None) for i in range(40)]
+    moon_km = np.concatenate([o["moon_km"] for o in out])
+    dist = np.linalg.norm(moon_km, axis=1)
+    to_earth = -moon_km / dist[:, None]
+    bf = np.einsum("nji,nj->ni", np.concatenate([o["moon_rot"] for o in out]), to_earth)
+    lon_code = np.degrees(np.arctan2(bf[:, 1], bf[:, 0]))
+    lat_code = np.degrees(np.arcsin(bf[:, 2]))
+    tdb = t_astropy.tdb
+    jd_emit = (tdb.jd1 - 2451545.0) + tdb.jd2 - dist / 299792.458 / 86400.0 + 2451545.0
+    lon_ref, lat_ref = _sub_observer_lon_lat(to_earth, *_formula_angles_moon(jd_emit))
+    assert np.max(np.abs((lon_code - lon_ref + 180) % 360 - 180)) < 1e-7
+    assert np.max(np.abs(lat_code - lat_ref)) < 1e-7
+    assert np.ptp(lat_ref) > 10.0  # the dates sample the latitude libration
+
+
+def test_mars_oppositions_and_distances():
+    """Mars oppositions 1963 Feb 4, 1965 Mar 9, 2010 Jan 29, about 0.67 AU away
+    (VALIDATION.md): the apparent geocentric ecliptic longitudes of Mars and the Sun differ
+    by 180 deg within a day of noon on the date, with Mars 0.66-0.68 AU away then.
+    Measured 11:57, 12:29, 19:43 UT at 0.671, 0.669, 0.664 AU."""
+    ts = E.timescale()
+    hours = np.arange(-5 * 24, 5 * 24 + 1, 1.0)
+    for year, month, day in ((1963, 2, 4), (1965, 3, 9), (2010, 1, 29)):
+        st = E.body_states(ts.utc(year, month, day, 12 + hours))
+
+        def apparent(v, st=st):
+            return E.aberrate(v / np.linalg.norm(v, axis=1, keepdims=True),
+                              st["earth_vel_km_s"])
+
+        lon_diff = (_ecliptic_longitude(apparent(st["mars_km"]))
+                    - _ecliptic_longitude(apparent(st["sun_km"]))) % 360.0 - 180.0
+        # One crossing of 180 deg in the ten days (it falls: Mars is retrograde then).
+        (i,) = np.flatnonzero(np.sign(lon_diff[:-1]) != np.sign(lon_diff[1:]))
+        when = hours[i] - lon_diff[i] / (lon_diff[i + 1] - lon_diff[i])
+        assert abs(when) < 24.0, (year, when)
+        km = np.interp(when, hours, np.linalg.norm(st["mars_km"], axis=1))
+        assert 0.66 < km / 149_597_870.7 < 0.68, (year, km)  # IAU 2012 astronomical unit
+
+
 def test_moon_librations_within_published_bounds():
     """Optical librations: about +-7.9 deg in longitude and +-6.7 deg in latitude."""
     ts = E.timescale()
@@ -247,16 +323,41 @@ def test_earth_rotation_matches_skyfield_itrs():
     assert np.max(np.abs(R - np.swapaxes(ref, 1, 2))) < 1e-8  # 2 mas
 
 
-@pytest.mark.parametrize("target, key", [("moon", "moon"), ("mars", "mars barycenter")])
-def test_illuminated_fraction_and_phase_angle_match_skyfields_almanac(target, key):
-    """Skyfield's almanac (its own apparent positions, light-time and Sun direction) gives
-    the geocentric illuminated fraction and phase angle over two years to 1e-8."""
-    from skyfield import almanac
+def astropy_illumination(t_astropy, body):
+    """Geocentric phase angle (deg) and illuminated fraction ``(1 + cos g) / 2`` from astropy.
 
-    t = E.timescale().tt_jd(2455197.5 + np.linspace(0.0, 700.0, 60))
-    out = E.compute(t, None, target=target)
-    eph = E.load_kernel()
-    np.testing.assert_allclose(out["illuminated_fraction"],
-                               almanac.fraction_illuminated(eph, key, t), atol=1e-6)
-    np.testing.assert_allclose(out["phase_angle_deg"],
-                               np.degrees(almanac.phase_angle(eph, key, t).radians), atol=1e-4)
+    Barycentric DE421 vectors read by astropy (jplephem, its own time scales): the Earth
+    at ``t``, the body and the Sun at the emission time ``t - lt`` (light-time iterated
+    here), phase ``g`` = the angle between the body -> Sun and body -> Earth vectors.
+    """
+    import astropy.units as u
+    from astropy.coordinates import get_body_barycentric
+
+    earth = get_body_barycentric("earth", t_astropy).xyz.to_value(u.km).T
+    lt = np.zeros(len(t_astropy))
+    for _ in range(4):
+        t_emit = t_astropy - lt * u.s
+        pos = get_body_barycentric(body, t_emit).xyz.to_value(u.km).T
+        lt = np.linalg.norm(pos - earth, axis=1) / 299792.458
+    to_sun = get_body_barycentric("sun", t_emit).xyz.to_value(u.km).T - pos
+    to_earth = earth - pos
+    cos_g = np.sum(to_sun * to_earth, 1) / (np.linalg.norm(to_sun, axis=1)
+                                            * np.linalg.norm(to_earth, axis=1))
+    return np.degrees(np.arccos(cos_g)), 0.5 * (1.0 + cos_g)
+
+
+@pytest.mark.parametrize("target", ["moon", "mars"])
+def test_illuminated_fraction_and_phase_angle_match_astropy(astropy_de421, target):
+    """Geocentric illuminated fraction and phase angle over two years against
+    :func:`astropy_illumination` (astropy's reading of DE421, its own light-time and time
+    scales; not Skyfield).  Measured 1e-11 in fraction, 1e-9 deg in phase; the limits
+    (1e-9, 1e-6 deg) catch the Sun taken at the reception instead of the emission time
+    (it moves the fraction by 1.3e-7 for the Moon, 2.5e-5 for Mars)."""
+    from astropy.time import Time
+
+    t_astropy = Time(2455197.5 + np.linspace(0.0, 700.0, 60), format="jd", scale="tt")
+    out = E.compute(E.timescale().from_astropy(t_astropy), None, target=target)
+    phase, frac = astropy_illumination(t_astropy, target)
+    assert phase.min() < 3.0 and phase.max() > (170.0 if target == "moon" else 35.0)
+    np.testing.assert_allclose(out["illuminated_fraction"], frac, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(out["phase_angle_deg"], phase, rtol=0, atol=1e-6)

@@ -29,12 +29,14 @@ def test_month_count_matches_astropy(astropy_de421):
     """Observable 10-minute instants in 2010-02 from Boston, against astropy altitudes.
 
     Astropy's AltAz (its own Earth orientation via ERFA, its own light-time and
-    aberration) and skyfield's almanac illuminated fraction are the independent path.
+    aberration) and the illuminated fraction from astropy's DE421 vectors
+    (``test_ephemeris.astropy_illumination``) are the independent path.
     """
     import astropy.units as u
     from astropy.coordinates import AltAz, EarthLocation, get_body
     from astropy.time import Time
-    from skyfield import almanac
+
+    from .test_ephemeris import astropy_illumination
 
     t_astropy = Time("2010-02-01T00:00:00", scale="utc") + np.arange(28 * 144) * 10 * u.min
     lat, lon, h = E.SITES["boston"]
@@ -42,15 +44,14 @@ def test_month_count_matches_astropy(astropy_de421):
     frame = AltAz(obstime=t_astropy, location=loc)
     moon_alt = get_body("moon", t_astropy, loc).transform_to(frame).alt.deg
     sun_alt = get_body("sun", t_astropy, loc).transform_to(frame).alt.deg
-    t = E.timescale().from_astropy(t_astropy)
-    frac = almanac.fraction_illuminated(E.load_kernel(), "moon", t)
+    _, frac = astropy_illumination(t_astropy, "moon")
     ref = np.sum((moon_alt >= 2) & (sun_alt <= -8) & (frac <= 0.85))
 
-    out = E.compute(t, (lat, lon, h))
+    out = E.compute(E.timescale().from_astropy(t_astropy), (lat, lon, h))
     ours = np.sum(O.classify(out["target_alt_deg"], out["sun_alt_deg"],
                              out["illuminated_fraction"], 2.0, -8.0, 0.85) == 0)
     assert ref > 500
-    assert abs(ours - ref) <= 0.005 * ref
+    assert abs(ours - ref) <= 0.005 * ref  # measured: equal (541)
 
 
 def test_no_observable_time_is_one_line_naming_the_limits(tmp_path):

@@ -62,12 +62,6 @@ def test_solver_path_rule():
     assert op.solver_path(2_250, budget=8 * 2_250**2 - 1) == "matrix-free"
 
 
-def test_storage_rule():
-    # A decade at 1 degree: 190,000 rows x 64,800 pixels x 8 bytes = 98.5 GB.
-    assert op.storage_rule(190_000, 64_800, free_bytes=77e9) == "recompute"
-    assert op.storage_rule(190_000, 64_800, free_bytes=200e9) == "store"
-
-
 def test_row_groups_cover_rows_and_keep_bins_whole():
     bins = np.repeat(np.arange(7), [3, 5, 1, 8, 2, 2, 9])
     groups = op.row_groups(len(bins), 10, bins, rows_per_task=6)

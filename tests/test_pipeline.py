@@ -169,6 +169,9 @@ def test_second_run_is_all_cache_hits(ci_run):
 
 
 def test_metrics_match_baseline(ci_run):
+    """A regression tripwire, not a correctness check: the baseline numbers were written
+    by moonshine itself (``--update``), so this catches change, not error.  The count of
+    observations is checked independently in test_observation_count_matches_astropy."""
     work, first, _ = ci_run
     assert first.returncode == 0, first.stderr
     new = json.loads((work / "results" / "ci-small" / "metrics.json").read_text())
@@ -178,6 +181,42 @@ def test_metrics_match_baseline(ci_run):
     for key, tol in TOLERANCE.items():
         assert abs(new[key] - old[key]) <= tol, f"{key}: baseline {old[key]:.4f}, " \
                                                f"now {new[key]:.4f} (tolerance {tol})"
+
+
+def test_observation_count_matches_astropy(ci_run, astropy_de421):
+    """ci-small's n_observations against astropy: instants of its grid (2010-02-20 to
+    02-27, every 20 min) with the Moon at or above 2 deg and the Sun at or below -8 deg at
+    Boston (astropy's AltAz) and the illuminated fraction at most 0.85 (astropy's DE421
+    vectors, ``test_ephemeris.astropy_illumination``).  Every such instant has a usable
+    lunar point, so all become rows.  The nearest instant to a limit is 0.07 deg (Moon
+    altitude) or 2.6e-4 (fraction) away; the two paths agree to 1e-3 deg and 1e-9."""
+    import astropy.units as u
+    import yaml
+    from astropy.coordinates import AltAz, EarthLocation, get_body
+    from astropy.time import Time
+
+    from moonshine.ephemeris import SITES
+
+    from .test_ephemeris import astropy_illumination
+
+    work, first, _ = ci_run
+    assert first.returncode == 0, first.stderr
+    exp = yaml.safe_load(CONFIG.read_text())
+    assert (exp["observer"], exp["time"]["step"], exp["observability"]) == (
+        {"site": "boston"}, "20min", {"min_target_altitude_deg": 2,
+                                      "max_sun_altitude_deg": -8,
+                                      "max_illuminated_fraction": 0.85})
+    start, stop = exp["time"]["start"], exp["time"]["stop"]  # datetimes (YAML timestamps)
+    n = int((stop - start).total_seconds() // 1200)  # stop excluded: 504 instants
+    t = Time(start.replace(tzinfo=None), scale="utc") + np.arange(n) * 20 * u.min
+    lat, lon, h = SITES["boston"]
+    loc = EarthLocation.from_geodetic(lon * u.deg, lat * u.deg, h * u.m)
+    frame = AltAz(obstime=t, location=loc)
+    moon_alt, sun_alt = (get_body(b, t, loc).transform_to(frame).alt.deg for b in ("moon", "sun"))
+    _, frac = astropy_illumination(t, "moon")
+    expected = int(np.sum((moon_alt >= 2) & (sun_alt <= -8) & (frac <= 0.85)))
+    m = json.loads((work / "results" / "ci-small" / "metrics.json").read_text())
+    assert m["n_observations"] == expected
 
 
 def test_dask_executor_gives_the_same_results(ci_run, tmp_path):

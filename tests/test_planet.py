@@ -282,3 +282,29 @@ def test_hapke_lunar_geometric_albedo():
     smooth = 10 ** (-0.4 * np.polyval(np.polyfit(a[1:], -2.5 * np.log10(p[1:]), 1), 0.0))
     assert 0.09 < smooth < 0.13  # measured 0.116
     assert 0.10 < p[0] < 0.15  # measured 0.131
+
+
+def test_hapke_lunar_bond_albedo():
+    """Bond albedo A = p q (Russell 1916): p the geometric albedo (the disk flux at zero
+    phase over a white Lambert disk's), q = 2 integral_0^pi Phi(a) sin a da the phase
+    integral, Phi normalized to 1 at a = 0.  The Moon's is about 0.07 (Lane & Irvine
+    1973; VALIDATION.md).  Gauss-Legendre over the phase angle (the nodes avoid a = 0).
+
+    Cross-check from the BRDF alone, without the planet's transfer matrix: a surface
+    element at incidence cosine mu0 reflects F mu0 A_h(mu0) dA in all, with
+    A_h(mu0) = integral f(mu0, mu, g) mu dOmega (the directional-hemispherical albedo);
+    over the lit hemisphere (dA = 2 pi R^2 dmu0) and over the intercepted pi R^2 F,
+    A = 2 integral_0^1 mu0 A_h(mu0) dmu0."""
+    p = float(disk_flux(HAPKE, 0.0)[0])
+    x, c = np.polynomial.legendre.leggauss(48)
+    a, c = 0.5 * np.pi * (x + 1), 0.5 * np.pi * c
+    q = 2 * np.sum(c * disk_flux(HAPKE, np.degrees(a)) / p * np.sin(a))
+    assert 0.055 < p * q < 0.085  # measured p = 0.136, q = 0.479, A = 0.0652
+
+    x, c = np.polynomial.legendre.leggauss(32)
+    mu, cm = 0.5 * (x + 1), 0.5 * c
+    phi, cp = 0.5 * np.pi * (x + 1), 0.5 * np.pi * c
+    m0, m, ph = np.meshgrid(mu, mu, phi, indexing="ij")
+    cos_g = m0 * m + np.sqrt((1 - m0**2) * (1 - m**2)) * np.cos(ph)
+    a_h = 2 * np.einsum("ijk,j,k->i", HAPKE(m0, m, cos_g) * m, cm, cp)  # azimuth 0..2pi
+    assert p * q == pytest.approx(2 * np.sum(cm * mu * a_h), rel=1e-3)  # measured 5e-5

@@ -4,13 +4,14 @@ geometry and exact small cases."""
 
 import json
 import math
+from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
 import yaml
 
-from moonshine.config import Sampling, load
+from moonshine.config import Experiment, Sampling, load
 from moonshine.grids import LatLonGrid
 from moonshine.pipeline import run
 from moonshine.stages_planet import longitude_profile, select_times
@@ -243,22 +244,42 @@ ROWS = ["2010-01-29T03:00:00Z,geocenter,V,-1.20,0.01",        # line 2
         "2010-06-01T05:00:00Z,geocenter,V,-1.21,0.01"]        # line 10: outside the window
 
 
-def test_photometry_file_through_the_kind(tmp_path):
+def boston_sees_mars(utc):
+    """Mars above 20 deg with the Sun below -12 deg at Boston (the planet kind's default
+    limits), from astropy's AltAz: at 2010-01-30 05:00 UT Mars is at 69.8 deg, the Sun at
+    -65.3 deg."""
+    from astropy import units as u
+    from astropy.coordinates import AltAz, EarthLocation, get_body
+    from astropy.time import Time
+
+    from moonshine.ephemeris import SITES
+
+    lat, lon, h = SITES["boston"]
+    t = Time(utc, scale="utc")
+    loc = EarthLocation.from_geodetic(lon * u.deg, lat * u.deg, h * u.m)
+    frame = AltAz(obstime=t, location=loc)
+    mars, sun = (get_body(b, t, loc).transform_to(frame).alt.deg for b in ("mars", "sun"))
+    return bool(mars >= 20.0 and sun <= -12.0)
+
+
+def test_photometry_file_through_the_kind(tmp_path, astropy_de421):
     """Bad rows are counted with their lines; per-band row sets differ; values arrive in
-    the model's units as 1361 * 10**(-0.4 (m - m_sun)) W/m^2."""
+    the model's units as 1361 * 10**(-0.4 (m - m_sun)) W/m^2.  V is used at the three
+    geocentre instants and at Boston's, where astropy puts Mars high in a dark sky."""
     with pytest.warns(UserWarning, match=r"phot.csv:8: uncertainty -0.01"):
         files = run_to(photometry_config(tmp_path, ROWS), tmp_path, until="reconstruct")
     with h5py.File(files["ephemeris"]) as eph, h5py.File(files["observe"]) as ob, \
             h5py.File(files["reconstruct"]) as rc, h5py.File(files["observability"]) as obs:
         summary = json.loads(eph.attrs["photometry"])
-        boston_ok = bool(obs["mask"][:][-1])  # instants are time-sorted: Boston is last
+        boston_kept = bool(obs["mask"][:][-1])  # instants are time-sorted: Boston is last
         y = ob["y_obs"][:]
         n_used = rc["n_used"][0].tolist()
         assert np.all(np.isfinite(rc["x_hat"][:]))
     assert (summary["n_bad"], summary["n_missing"], summary["n_outside_window"],
             summary["n_rows_band_not_in_scene"]) == (1, 1, 1, 1)
     assert summary["bad_rows"][0].endswith(":8: uncertainty -0.01 must be > 0")
-    assert n_used == [3 + boston_ok, 1]  # V at 3 (or 4) instants, B at one
+    assert boston_sees_mars("2010-01-30T05:00:00") and boston_kept
+    assert n_used == [4, 1]  # V at 3 geocentre instants and Boston's, B at one
     m_sun_v = 4.81 + 5 * math.log10(math.pi / 6_480_000)
     assert y[0, 0] == pytest.approx(1361.0 * 10 ** (-0.4 * (-1.20 - m_sun_v)), rel=1e-4)
     assert np.isnan(y[1, 1])
@@ -358,13 +379,13 @@ def test_realizations_need_a_simulation(tmp_path):
     path = make_config(tmp_path, noise={"realizations": 2},
                        observations={"file": "phot.csv"})
     with pytest.raises(ValueError, match="does not apply to observations.file"):
-        from moonshine.stages_planet import realizations
-
-        realizations(load(path))
+        load(path)
+    exo = yaml.safe_load((Path(__file__).parents[1] / "configs" / "exo-earth.yaml").read_text())
+    exo["noise"]["realizations"] = 2
+    with pytest.raises(ValueError, match="not supported for an exoplanet"):
+        Experiment.model_validate(exo)
     cfg = yaml.safe_load(path.read_text())
     cfg.update(kind="earthshine", target={"body": "moon"}, scene={"body": "earth"})
     cfg.pop("observations")
     with pytest.raises(ValueError, match="realizations > 1 is for kinds rim and planet"):
-        from moonshine.config import Experiment
-
         Experiment.model_validate(cfg)

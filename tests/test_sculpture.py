@@ -150,9 +150,6 @@ def test_spectral_metrics_exact_case():
     assert sa.effective_rank(s) == 3  # 0.001 is not above 1e-3 * 10
     assert sa.condition_number(s[:3]) == pytest.approx(10.0)
     assert sa.condition_number(s[:3], n_light=4) == pytest.approx(1 / np.finfo(float).eps)
-    x = np.array([0.0, 2.0, 4.0])
-    assert sa.psnr_db(x + np.array([0.4, -0.4, 0.4]), x) == pytest.approx(20 * np.log10(10))
-    assert sa.pearson_r(2 * x + 1, x) == pytest.approx(1.0)
 
 
 SMALL = {

@@ -18,17 +18,28 @@ from moonshine.stages import (
 
 
 def test_fig4_region_geometry():
-    grid = LatLonGrid(72, 36)
+    """Sun and Moon over 0 N 0 E (new Moon), Moon at d = 384400 km: a point of the Earth
+    (R = 6371 km) sees the Moon's centre above its horizon only within arccos(R / d) =
+    89.05 deg of the sub-Moon point, not 90 (a Moon at infinity would light the band
+    89.05-90 deg too).  Inside, the weight is cos(theta) * cos(z), with the Moon's zenith
+    angle z from the Earth-centre / point / Moon triangle: cos z = (d cos theta - R) /
+    sqrt(d^2 + R^2 - 2 d R cos theta).  Cell centres every 0.5 deg, so the band holds
+    cells."""
+    grid = LatLonGrid(720, 360)
     sun = np.array([1.496e8, 0.0, 0.0])
-    moon = np.array([384400.0, 0.0, 0.0])
-    new = sunlit_and_seen_from_moon(grid, sun, moon, np.eye(3))
-    full = sunlit_and_seen_from_moon(grid, -sun, moon, np.eye(3))
+    d, R = 384400.0, 6371.0
+    new = sunlit_and_seen_from_moon(grid, sun, np.array([d, 0.0, 0.0]), np.eye(3))
+    full = sunlit_and_seen_from_moon(grid, -sun, np.array([d, 0.0, 0.0]), np.eye(3))
     assert np.all(full == 0)  # the lit side faces away from the Moon
-    area = grid.solid_angle / (4 * np.pi)
-    # Seen from 60.3 Earth radii the Moon's horizon circle leaves a cap of (1 - 1/60.3)/2.
-    frac = area[new > 0].sum()
-    assert abs(frac - 0.5 * (1 - 6371.0 / 384400.0)) < 0.01
-    assert grid.lon_rad[np.argmax(new)] ** 2 + grid.lat_rad[np.argmax(new)] ** 2 < 0.01
+    cos_t = np.cos(grid.lat_rad) * np.cos(grid.lon_rad)
+    theta = np.degrees(np.arccos(cos_t))
+    horizon = np.degrees(np.arccos(R / d))
+    band = (theta > horizon) & (theta < 90.0)
+    assert band.sum() > 1000 and np.all(new[band] == 0)
+    inside = theta < horizon
+    assert np.all(new[inside] > 0) and np.all(new[~inside] == 0)
+    cos_z = (d * cos_t - R) / np.sqrt(d**2 + R**2 - 2 * d * R * cos_t)
+    np.testing.assert_allclose(new[inside], (cos_t * cos_z)[inside], rtol=0, atol=1e-12)
 
 
 def test_noise_from_psnr():

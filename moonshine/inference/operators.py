@@ -9,12 +9,12 @@ Beyond it, the *matrix-free* path below never forms the matrix: workers hold one
 block of ``A`` and a block of at most ``VECTOR_BYTES`` of vectors; the client holds a
 few ``n_pix``-vectors and the ``n_pix x k`` Nystrom factor.
 
-**Where A lives.**  Rule (:func:`storage_rule`): ``A`` is stored (HDF5, read once per
-operator product) while ``8 n_rows n_pix`` bytes fit half the free disk; otherwise
-every product recomputes its rows on the workers from the geometry
-(:class:`KernelRows`).  Recomputing costs a whole transfer per product (at 1 degree,
-about 18 ms per row against 0.5 ms to read and apply a stored row on these machines,
-``bench/bench_scale.py``), so it is only the fallback for an ``A`` that does not fit.
+**Where A lives.**  The transfer stage stores ``A`` (HDF5, read once per operator
+product; 8 bytes per entry, so about 100 GB at 1 degree over a year).  A source that
+recomputes each row from the geometry instead (:class:`KernelRows`) needs no disk but
+costs a whole transfer per product (at 1 degree, about 18 ms per row against 0.5 ms to
+read and apply a stored row on these machines, ``bench/bench_scale.py``); the pipeline
+does not use it.
 
 **Products.**  Rows are split into tasks (:func:`row_groups`; with bins, whole bins
 per task) by rules that depend only on the problem, each task streams its rows in
@@ -104,14 +104,6 @@ def solver_path(n_pix, budget=DEFAULT_MEMORY_BUDGET):
     """``'normal'`` if one dense ``n_pix x n_pix`` float64 matrix fits ``budget`` bytes,
     else ``'matrix-free'``."""
     return "normal" if 8.0 * n_pix**2 <= budget else "matrix-free"
-
-
-def storage_rule(n_rows, n_pix, free_bytes=None, path=".", fraction=0.5):
-    """``'store'`` if ``A`` (float64) fits ``fraction`` of the free disk, else ``'recompute'``."""
-    if free_bytes is None:
-        st = os.statvfs(path)
-        free_bytes = st.f_bavail * st.f_frsize
-    return "store" if 8.0 * n_rows * n_pix <= fraction * free_bytes else "recompute"
 
 
 # --- sources of rows of A -------------------------------------------------------------

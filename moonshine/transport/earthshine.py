@@ -47,21 +47,16 @@ from moonshine.brdf import (
     _TINY,
     HAPKE_MOON,
     _eta,
-    h_function,
     h_inverse_pair_simd,
     hapke,
     hapke_core,
-    hg_phase,
-    shoe,
+    rough_cosines,
+    rough_hapke,
     simd_atan,
     simd_exp,
 )
-from moonshine.grids import unit_vectors
-
-EARTH_RADIUS_KM = 6371.0
-MOON_RADIUS_KM = 1737.4
-AU_KM = 149_597_870.7  # IAU 2012 Resolution B2
-SOLAR_CONSTANT_W_M2 = 1361.0  # total solar irradiance at 1 AU, Kopp & Lean (2011), GRL 38, L01706
+from moonshine.constants import AU_KM, EARTH_RADIUS_KM, MOON_RADIUS_KM, SOLAR_FLUX_1AU
+from moonshine.grids import normalized, unit_vectors
 
 # Ten fixed lunar sample points (selenographic latitude, east longitude; degrees), five
 # highland points near each limb.  The paper takes "a set of 10 points with fixed lunar
@@ -100,11 +95,7 @@ def lunar_points(spec):
 
 def solar_flux(distance_km):
     """Solar irradiance, W m^-2, at ``distance_km`` from the Sun (inverse square from 1 AU)."""
-    return SOLAR_CONSTANT_W_M2 * (AU_KM / np.asarray(distance_km, dtype=float)) ** 2
-
-
-def _unit(v):
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+    return SOLAR_FLUX_1AU * (AU_KM / np.asarray(distance_km, dtype=float)) ** 2
 
 
 def lunar_point_geometry(sun_km, moon_km, observer_km, moon_rot, lat_deg, lon_deg,
@@ -122,7 +113,7 @@ def lunar_point_geometry(sun_km, moon_km, observer_km, moon_rot, lat_deg, lon_de
     u = unit_vectors(np.radians(lat_deg), np.radians(lon_deg))  # (P, 3) body-fixed
     normal = np.einsum("tij,pj->tpi", np.asarray(moon_rot, dtype=float), u)
     position = np.asarray(moon_km, dtype=float)[:, None, :] + moon_radius_km * normal
-    to_obs = _unit(np.asarray(observer_km, dtype=float)[:, None, :] - position)
+    to_obs = normalized(np.asarray(observer_km, dtype=float)[:, None, :] - position)
     cos_obs = np.einsum("tpi,tpi->tp", normal, to_obs)
     sun_side = np.einsum("tpi,tpi->tp", normal, np.asarray(sun_km, float)[:, None, :] - position)
     sunlit = sun_side > 0
@@ -154,7 +145,7 @@ def sunlit_radiance(sun_km, moon_km, observer_km, moon_rot, lat_deg, lon_deg, ha
     geo = lunar_point_geometry(sun_km, moon_km, observer_km, moon_rot, lat_deg, lon_deg)
     to_sun = np.asarray(sun_km, float)[:, None, :] - geo["position_km"]
     flux = solar_flux(np.linalg.norm(to_sun, axis=-1))
-    to_sun = _unit(to_sun)
+    to_sun = normalized(to_sun)
     cos_i = np.einsum("tpi,tpi->tp", geo["normal"], to_sun)
     cos_g = np.einsum("tpi,tpi->tp", to_sun, geo["to_observer"])
     ok = geo["sunlit"] & geo["visible"]
@@ -324,25 +315,14 @@ def _hapke_given_emission(mu0, cos_g, mu, sin1, eta1, e1_1, e2_1, w, b0, h, xi, 
     cos_psi = (cos_g - mu0 * mu) / (sin0 * sin1 + _TINY)
     cos_psi = np.minimum(np.maximum(cos_psi, -1.0), 1.0)
     psi = np.arccos(cos_psi)
-    sin2_half = 0.5 * (1.0 - cos_psi)
-    f = np.exp(-2.0 * np.sqrt((1.0 - cos_psi) / (1.0 + cos_psi + _TINY)))
     eta0, e1_0, e2_0 = _eta(mu0, sin0, tan_t, chi)
-    if mu0 > mu:  # i < e: Hapke (1984) eqs. 46, 47, 50
-        d = 2.0 - e1_1 - psi / np.pi * e1_0
-        m0 = chi * (mu0 + sin0 * tan_t * (cos_psi * e2_1 + sin2_half * e2_0) / d)
-        m1 = chi * (mu + sin1 * tan_t * (e2_1 - sin2_half * e2_0) / d)
-        den = 1.0 - f + f * chi * mu0 / eta0
-    else:  # i > e: eqs. 49, 50', 51
-        d = 2.0 - e1_0 - psi / np.pi * e1_1
-        m0 = chi * (mu0 + sin0 * tan_t * (e2_0 - sin2_half * e2_1) / d)
-        m1 = chi * (mu + sin1 * tan_t * (cos_psi * e2_0 + sin2_half * e2_1) / d)
-        den = 1.0 - f + f * chi * mu / eta1
-    s_over_mu0 = m1 / eta1 / eta0 * chi * (1.0 / den)
-    ms = (1.0 + shoe(cos_g, b0, h)) * hg_phase(cos_g, xi)
-    ms = ms + h_function(m0, w) * h_function(m1, w) - 1.0
-    return w / (4.0 * np.pi) * m0 / (m0 + m1) * ms * s_over_mu0
-
-
+    if mu0 > mu:  # i < e
+        m0, m1, den = rough_cosines(mu0, sin0, eta0, e1_0, e2_0, mu, sin1, e1_1, e2_1,
+                                    cos_psi, psi, tan_t, chi)
+    else:
+        m1, m0, den = rough_cosines(mu, sin1, eta1, e1_1, e2_1, mu0, sin0, e1_0, e2_0,
+                                    cos_psi, psi, tan_t, chi)
+    return rough_hapke(m0, m1, m1 / eta1 / eta0 * chi * (1.0 / den), cos_g, w, b0, h, xi)
 
 
 @numba.njit(cache=True, error_model="numpy", fastmath={"contract"})
@@ -585,7 +565,8 @@ def earthshine_matrix(sun_km, moon_km, observer_km, earth_rot, moon_rot, grid,
     grid : a :mod:`moonshine.grids` grid of the Earth (``n_pix`` columns).
     points_lat_deg, points_lon_deg : (P,) selenographic latitude and east longitude of
         the lunar sample points (see :func:`lunar_points`).
-    hapke_params : overrides of the lunar Hapke parameters (``w, b0, h, xi``).
+    hapke_params : overrides of the lunar Hapke parameters (``w, b0, h, xi,
+        theta_bar_deg``).
     supersample : integrate each pixel on a ``supersample``-times finer grid (in both
         directions) so the terminator and the lunar horizon cut pixels correctly.
     dtype : dtype of ``A`` (the kernel computes in float64).

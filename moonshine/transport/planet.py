@@ -46,11 +46,8 @@ import numpy as np
 import scipy.sparse as sp
 from numba import njit, prange
 
+from moonshine.constants import AU_KM, SOLAR_FLUX_1AU
 from moonshine.grids import LatLonGrid
-
-AU_KM = 149_597_870.7
-#: Total solar irradiance at 1 AU, W/m^2 (Kopp & Lean 2011, GRL 38, L01706: 1360.8 +- 0.5).
-SOLAR_FLUX_1AU = 1361.0
 
 
 def flux_scale(d_sun_km, d_obs_km, radius_km, solar_flux=SOLAR_FLUX_1AU):

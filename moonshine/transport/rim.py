@@ -53,6 +53,7 @@ import numba
 import numpy as np
 from numba.extending import register_jitable
 
+from moonshine.grids import normalized
 from moonshine.transport.earthshine import (
     EARTH_RADIUS_KM,
     MOON_RADIUS_KM,
@@ -156,10 +157,6 @@ def earth_pixels(grid, earth_rot, supersample=1, earth_radius_km=EARTH_RADIUS_KM
 # --- sampling the dark limb -----------------------------------------------------------
 
 
-def _unit(v):
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
-
-
 def sky_frame(sun_km, moon_km, observer_km):
     """The observer's view of the Moon at one instant.
 
@@ -178,8 +175,8 @@ def sky_frame(sun_km, moon_km, observer_km):
     s_sky = s - (s @ d0) * d0
     if np.linalg.norm(s_sky) < 1e-9 * np.linalg.norm(s):
         raise ValueError("the Sun is along the line of sight: no dark limb is defined")
-    dark = -_unit(s_sky)
-    north = _unit(np.array([0.0, 0.0, 1.0]) - d0[2] * d0)
+    dark = -normalized(s_sky)
+    north = normalized(np.array([0.0, 0.0, 1.0]) - d0[2] * d0)
     east = np.cross(north, d0)
     pa = math.degrees(math.atan2(-dark @ east, -dark @ north)) % 360.0
     return {"center": d0, "dark": dark, "across": np.cross(d0, dark), "north": north,
@@ -226,12 +223,12 @@ def _line_directions(frame, phi, depth_rad, offsets_rad):
     e_t = -np.sin(phi) * e1 + np.cos(phi) * e2
     dr = np.tan(offsets_rad[:, 0])[None, None, :, None]
     dt = np.tan(offsets_rad[:, 1])[None, None, :, None]
-    return _unit(center + dr * e_r + dt * e_t)
+    return normalized(center + dr * e_r + dt * e_t)
 
 
 def _sunlit(position, normal, sun_km):
     """Sine of the Sun's altitude above each point's horizon (positive: sunlit)."""
-    return np.einsum("...i,...i->...", normal, _unit(np.asarray(sun_km, float) - position))
+    return np.einsum("...i,...i->...", normal, normalized(np.asarray(sun_km, float) - position))
 
 
 def _dark_limit(frame, sign, depth, offsets, sun_km, moon_km, observer_km, iters=40):
@@ -490,11 +487,11 @@ def disk_image(sun_km, moon_km, observer_km, n=401, half_width=1.05, hapke_param
     half = half_width * math.tan(frame["radius_rad"])
     x = np.linspace(-half, half, n)
     ex, ny = np.meshgrid(x, x)
-    u = _unit(frame["center"] + ex[..., None] * frame["east"] + ny[..., None] * frame["north"])
+    u = normalized(frame["center"] + ex[..., None] * frame["east"] + ny[..., None] * frame["north"])
     on, pos, nrm, cos_obs = intersect_moon(u, observer_km, moon_km)
     to_sun = np.asarray(sun_km, float).reshape(3) - np.where(on[..., None], pos, 0.0)
     flux = solar_flux(np.linalg.norm(to_sun, axis=-1))
-    to_sun = _unit(to_sun)
+    to_sun = normalized(to_sun)
     cos_i = np.where(on, np.einsum("...i,...i->...", np.nan_to_num(nrm), to_sun), 0.0)
     cos_g = np.einsum("...i,...i->...", to_sun, -u)
     f = hapke(np.where(on, cos_i, 0.0), cos_obs, cos_g, **(hapke_params or {}))
