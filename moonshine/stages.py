@@ -30,6 +30,14 @@ def night_gap_days(exp):
     return NIGHT_GAP_STEPS * step / DAY_S if step else NIGHT_GAP_DEFAULT_DAYS
 
 
+def row_chunks(A):
+    """``inference.gaussian.row_chunks`` imported on use: the inference package pulls in
+    scipy.linalg, and registering the stages (every command) should not."""
+    from .inference.gaussian import row_chunks
+
+    return row_chunks(A)
+
+
 def _target(exp):
     return exp.target.body
 
@@ -147,10 +155,8 @@ def transfer_stage(ctx, out):
                          "is a lunar sample point lit by the Earth and seen by the observer")
     out["time_index"] = time_index
     out["bin"] = obs["bin"][:][time_index]
-    coverage = np.zeros(grid.n_pix)
     A = out["A"]
-    for lo in range(0, A.shape[0], 4096):
-        coverage += A[lo:lo + 4096].sum(axis=0)
+    coverage = sum((Ac.sum(axis=0) for _, Ac in row_chunks(A)), np.zeros(grid.n_pix))
     out["coverage"] = coverage
     out.attrs["n_rows"] = len(time_index)
     out.attrs["n_dropped"] = int(len(idx) - len(time_index))
@@ -188,15 +194,12 @@ def scene_stage(ctx, out):
 
 def _clean_signal(A, x_true, x_bins=None, bins=None):
     """``A x`` per band (n_bands, n_rows); with ``x_bins`` each row uses its bin's map."""
-    n = A.shape[0]
-    y = np.zeros((x_true.shape[0], n))
-    for lo in range(0, n, 4096):
-        Ac = A[lo:lo + 4096]
+    y = np.zeros((x_true.shape[0], A.shape[0]))
+    for rows, Ac in row_chunks(A):
         if x_bins is None:
-            y[:, lo:lo + len(Ac)] = x_true @ Ac.T
+            y[:, rows] = x_true @ Ac.T
         else:
-            xb = x_bins[bins[lo:lo + len(Ac)]]  # (rows, bands, pix)
-            y[:, lo:lo + len(Ac)] = np.einsum("rp,rbp->br", Ac, xb)
+            y[:, rows] = np.einsum("rp,rbp->br", Ac, x_bins[bins[rows]])  # (rows, bands, pix)
     return y
 
 
@@ -393,8 +396,7 @@ def cloud_covariance(exp, grid, x_surface):
 def cloud_row_variance(A, cov):
     """Mean over rows of ``diag(A Sigma_t A^T)``: the variance clouds add to one observation."""
     total, n = 0.0, A.shape[0]
-    for lo in range(0, n, 4096):
-        Ac = np.asarray(A[lo:lo + 4096])
+    for _, Ac in row_chunks(A):
         if "factor" in cov:
             total += np.sum((Ac @ cov["factor"]) ** 2)
         else:
@@ -478,8 +480,7 @@ def merge_band_diagnostics(ds):
 
 def row_sums(A):
     """``A 1`` in row chunks: each row's signal from a uniform unit map."""
-    return np.concatenate([np.zeros(0)] + [np.asarray(A[lo:lo + 4096]).sum(axis=1)
-                                           for lo in range(0, A.shape[0], 4096)])
+    return np.concatenate([np.zeros(0)] + [Ac.sum(axis=1) for _, Ac in row_chunks(A)])
 
 
 def uniform_fit_levels(sums, y, sigma=None):
@@ -734,7 +735,7 @@ def write_figures(fig_dir, exp, grid, tr, eph, ob, x_true, x_hat, x_std, met, se
     ti = tr["time_index"][:]
     if len(ti) > 1:
         y, sig = ob["y"][0], ob["sigma"][0]
-        y_pred = np.concatenate([A[lo:lo + 4096] @ x_hat[0] for lo in range(0, len(ti), 4096)])
+        y_pred = np.concatenate([Ac @ x_hat[0] for _, Ac in row_chunks(A)])
         plots.light_curve_figure(fig_dir / "light_curve.png", eph["utc"][:][ti], y, y_pred, sig,
                                  unit=tr.attrs.get("unit", "").split(" per")[0])
         rows, labels = _fig4_regions(eph, grid)

@@ -8,7 +8,6 @@ from moonshine.inference.priors import (
     gaussian_precision,
     irls_weights,
     sparse_penalty,
-    weighted_laplacian,
 )
 
 
@@ -91,8 +90,9 @@ def test_majorizer_lies_above_penalty():
         assert np.all(phi(z) <= bound + 1e-12)
 
 
-def test_weighted_laplacian_equals_precision_with_those_weights():
+def test_weighted_precision_exact_case():
+    """``D^T diag(v) D`` on a 4-node chain, by hand (the quadratic form of an IRLS step)."""
     D, _ = chain_differences(4)
     v = np.array([1.0, 2.0, 3.0])
     expected = np.array([[1, -1, 0, 0], [-1, 3, -2, 0], [0, -2, 5, -3], [0, 0, -3, 3]], float)
-    np.testing.assert_array_equal(weighted_laplacian(D, v).toarray(), expected)
+    np.testing.assert_array_equal(gaussian_precision(D, v).toarray(), expected)

@@ -56,8 +56,3 @@ def irls_weights(z, p=DEFAULT_EXPONENT, eps=0.0):
     """
     z = np.asarray(z, float)
     return 0.5 * p * (z * z + eps * eps) ** (0.5 * p - 1.0)
-
-
-def weighted_laplacian(D, edge_weights):
-    """``D^T diag(edge_weights) D`` (sparse): the quadratic form of an IRLS step."""
-    return gaussian_precision(D, edge_weights)
