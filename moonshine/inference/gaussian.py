@@ -163,10 +163,16 @@ def accumulate(chunks, y, sigma=None):
     return acc.result(sigma)
 
 
+def ridge_of(Q, ridge=DEFAULT_RIDGE):
+    """The absolute ridge ``r = ridge * mean(diag Q)`` (dense or sparse ``Q``): it makes
+    ``Q`` (singular: constant maps cost nothing) positive definite at a relative size."""
+    return ridge * float(np.mean(Q.diagonal()))
+
+
 def prior_precision(Q, ridge=DEFAULT_RIDGE):
-    """Dense ``Q' = Q + r I`` with ``r = ridge * mean(diag Q)``; returns ``(Q', r)``."""
+    """Dense ``Q' = Q + r I`` with ``r`` of :func:`ridge_of`; returns ``(Q', r)``."""
     Qd = Q.toarray() if sp.issparse(Q) else np.array(Q, float)
-    r = ridge * float(np.mean(np.diag(Qd)))
+    r = ridge_of(Qd, ridge)
     Qd[np.diag_indices_from(Qd)] += r
     return Qd, r
 

@@ -91,16 +91,22 @@ def whiten_bin(A_i, y_i, eta, sigma_t=None, factor=None):
     so ``W_i^T W_i = A_i^T C_i^-1 A_i`` and ``W_i^T z_i = A_i^T C_i^-1 y_i``.
     """
     A_i = np.asarray(A_i, float)
+    R = bin_factor(A_i, eta, sigma_t, factor)
+    W = sl.solve_triangular(R, A_i, lower=True, check_finite=False)
+    z = sl.solve_triangular(R, y_i, lower=True, check_finite=False)
+    return W, z, 2.0 * float(np.sum(np.log(np.diag(R))))
+
+
+def bin_factor(A_i, eta, sigma_t=None, factor=None):
+    """Lower Cholesky factor ``R`` of one bin's ``C_i = A_i Sigma_t A_i^T + eta**2 I``
+    (arguments as :func:`whiten_bin`)."""
     if factor is not None:
         B = A_i @ factor
         C = B @ B.T
     else:
         C = A_i @ (sigma_t @ A_i.T)
     C[np.diag_indices_from(C)] += eta**2
-    R = sl.cholesky(C, lower=True, overwrite_a=True, check_finite=False)
-    W = sl.solve_triangular(R, A_i, lower=True, check_finite=False)
-    z = sl.solve_triangular(R, y_i, lower=True, check_finite=False)
-    return W, z, 2.0 * float(np.sum(np.log(np.diag(R))))
+    return sl.cholesky(C, lower=True, overwrite_a=True, check_finite=False)
 
 
 def bin_rows(bins):

@@ -79,7 +79,15 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spl
 
 from ..executor import LocalExecutor
-from .gaussian import DEFAULT_RIDGE, GaussianPosterior, NormalEquations, _as_bands
+from .gaussian import (
+    DEFAULT_RIDGE,
+    GaussianPosterior,
+    NormalEquations,
+    _as_bands,
+    ridge_of,
+    strength_scale,
+)
+from .marginal import bin_factor
 from .priors import DEFAULT_EXPONENT, gaussian_precision, irls_weights
 from .sparse import DEFAULT_EPS_REL, DEFAULT_SEARCH_ITER, SparseMAP, _BandIRLS, _ridge, band_maps
 
@@ -231,17 +239,6 @@ def _blocks(start, stop, bounds, block):
         k = j
 
 
-def _whiten(A_i, cov):
-    """Lower Cholesky factor of ``C_i = A_i Sigma_t A_i^T + eta^2 I`` (:mod:`.marginal`)."""
-    if cov.get("factor") is not None:
-        B = A_i @ cov["factor"]
-        C = B @ B.T
-    else:
-        C = A_i @ (cov["sigma_t"] @ A_i.T)
-    C[np.diag_indices_from(C)] += cov["eta"] ** 2
-    return sl.cholesky(C, lower=True, overwrite_a=True, check_finite=False)
-
-
 # --- tasks (module level: picklable) ----------------------------------------------------
 # Tasks copy their inputs into fresh C-ordered arrays: a local task would otherwise get
 # views (strided slices) where a Dask task gets unpickled copies, and numpy and BLAS may
@@ -273,7 +270,7 @@ def _prepass_task(item, *, source, block, cov=None):
         else:
             W, z = np.empty_like(Ab), np.empty_like(yb)
             for a, b in zip(bb[:-1], bb[1:], strict=True):
-                R = _whiten(Ab[a:b], cov)
+                R = bin_factor(Ab[a:b], cov["eta"], cov.get("sigma_t"), cov.get("factor"))
                 W[a:b] = sl.solve_triangular(R, Ab[a:b], lower=True, check_finite=False)
                 z[a:b] = sl.solve_triangular(R, yb[a:b], lower=True, check_finite=False)
                 logdet += 2.0 * float(np.sum(np.log(np.diag(R))))
@@ -733,8 +730,9 @@ class CGGaussianPosterior(GaussianPosterior):
 
 
 def _ridged(Q, ridge):
+    """Sparse ``Q' = Q + r I`` with ``r`` of :func:`.gaussian.ridge_of`; ``(Q', r)``."""
     Q = sp.csr_matrix(Q, dtype=float)
-    r = ridge * float(Q.diagonal().mean())
+    r = ridge_of(Q, ridge)
     return (Q + r * sp.eye(Q.shape[0], format="csr")).tocsr(), r
 
 
@@ -757,8 +755,7 @@ def gaussian_posterior_cg(ne, Q, strength="auto", *, ridge=DEFAULT_RIDGE, std=Tr
     H = ne.AtA
     n, nb = ne.n_pix, ne.n_bands
     Qp, r = _ridged(Q, ridge)
-    scale = float(H.diagonal().sum()) / float(sp.csr_matrix(Q).diagonal().sum())
-    scale = scale if scale > 0 else 1.0
+    scale = strength_scale(ne, Q)
     U, lam = H.nystrom(rank, seed)
     auto = isinstance(strength, str)
     if auto and strength != "auto":

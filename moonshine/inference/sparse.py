@@ -44,6 +44,7 @@ from .gaussian import (
     DEFAULT_RIDGE,
     GaussianPosterior,
     gaussian_posterior,
+    ridge_of,
     strength_scale,
 )
 from .priors import DEFAULT_EXPONENT, gaussian_precision, irls_weights, sparse_penalty
@@ -80,9 +81,8 @@ class SparseMAP:
 
 
 def _ridge(D, w, ridge):
-    """Absolute ridge ``r = ridge * mean(diag Q)`` as in :func:`.gaussian.prior_precision`."""
-    diag_q = np.asarray(D.multiply(D).T @ w).ravel()
-    return ridge * float(diag_q.mean())
+    """:func:`.gaussian.ridge_of` the prior precision ``Q = D^T diag(w) D``."""
+    return ridge_of(gaussian_precision(D, w), ridge)
 
 
 def sparse_objective(ne, D, w, x, beta, p=DEFAULT_EXPONENT, eps=0.0, r=0.0):
