@@ -74,19 +74,11 @@ def _describe_stage(rec):
     name = rec["name"]
     how = "computed" if rec.get("computed") else "cached"
     line = f"{name:<14} {how:<8} {rec['seconds']:7.2f} s"
-    if rec["path"] is None or str(rec["path"]).endswith(".json"):
+    if str(rec["path"]).endswith(".json"):
         return f"{line}  {rec['path']}"
     with h5py.File(rec["path"], "r") as f:
-        a = f.attrs
-        if name == "ephemeris":
-            line += f"  {len(f['jd_tt'])} times from {a['observer']}"
-        elif name == "observability":
-            counts = ", ".join(f"{k[2:]} {a[k]}" for k in a if k.startswith("n_")
-                               and k != "n_nights")
-            line += f"  {a['n_observable']} observable on {a['n_nights']} nights ({counts})"
-        elif "summary" in a:
-            line += f"  {a['summary']}"
-    return line
+        summary = f.attrs.get("summary")
+    return f"{line}  {summary}" if summary is not None else line
 
 
 class _LogFormat(logging.Formatter):

@@ -68,6 +68,14 @@ def ephemeris_stage(ctx, out):
     out.attrs["geocentric"] = all(s.coordinates() is None for s in sites)
     out.attrs["units"] = json.dumps({"positions": "km, GCRS axes, geocentric, astrometric",
                                      "rotations": "body-fixed -> GCRS", "angles": "deg"})
+    out.attrs["summary"] = f"{n * len(sites)} times from {out.attrs['observer']}"
+
+
+def observability_summary(attrs):
+    """``N observable on M nights (word count, ...)`` from an observability file's attrs."""
+    counts = ", ".join(f"{k[2:]} {attrs[k]}" for k in attrs
+                       if k.startswith("n_") and k != "n_nights")
+    return f"{attrs['n_observable']} observable on {attrs['n_nights']} nights ({counts})"
 
 
 @stage("observability", "1", upstream=("ephemeris",), sections=("observability", "time"))
@@ -95,6 +103,7 @@ def observability_stage(ctx, out):
     out.attrs["limits"] = json.dumps(lim.model_dump(mode="json"))
     out.attrs["night_rule"] = (f"a new night starts after a gap of more than {gap * 24:.2f} h "
                                "between kept instants")
+    out.attrs["summary"] = observability_summary(out.attrs)
 
 
 # --- transfer -----------------------------------------------------------------------

@@ -176,6 +176,7 @@ def exo_observability_stage(ctx, out):
     out.attrs["limits"] = json.dumps({"behind_star": "projected separation < stellar radius"})
     out.attrs["night_rule"] = (f"a new visit starts after a gap of more than {gap * 24:.2f} h "
                                "between kept instants")
+    out.attrs["summary"] = S.observability_summary(out.attrs)
 
 
 # --- transfer ----------------------------------------------------------------------------
