@@ -810,6 +810,13 @@ def read_resolution(f):
             **json.loads(f.attrs["resolution"])}
 
 
+def write_fits_maps(folder, grid, x_hat, x_std, x_true, band_names):
+    """``x_hat.fits``, ``x_std.fits`` and ``x_true.fits`` in ``folder`` (:func:`write_fits`)."""
+    for name, x, what in (("x_hat", x_hat, "reconstruction"), ("x_std", x_std, "posterior std"),
+                          ("x_true", x_true, "truth")):
+        write_fits(folder / f"{name}.fits", grid, x, band_names, what)
+
+
 def write_fits(path, grid, x, band_names, what):
     """Plate-carree FITS cube (bands, lat, lon) with a CAR WCS in degrees."""
     from astropy.io import fits
@@ -914,9 +921,7 @@ def report_stage(ctx, out):
             f.attrs["psnr_db"] = levels
             f.attrs["bands"] = exp.scene.bands
         if exp.output.fits:
-            write_fits(tmp / "x_hat.fits", grid, x_hat_l[0], exp.scene.bands, "reconstruction")
-            write_fits(tmp / "x_std.fits", grid, x_std_l[0], exp.scene.bands, "posterior std")
-            write_fits(tmp / "x_true.fits", grid, x_true, exp.scene.bands, "truth")
+            write_fits_maps(tmp, grid, x_hat_l[0], x_std_l[0], x_true, exp.scene.bands)
         bar.update()
         seconds["report"] = time.perf_counter() - t_start
         return metrics

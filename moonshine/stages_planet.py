@@ -714,9 +714,7 @@ def planet_report_stage(ctx, out):
             f.attrs["runs"] = json.dumps([d for _, _, d in runs])
             f.attrs["bands"] = bands
         if exp.output.fits:
-            S.write_fits(tmp / "x_hat.fits", grid, x_hat_r[0], bands, "reconstruction")
-            S.write_fits(tmp / "x_std.fits", grid, x_std_r[0], bands, "posterior std")
-            S.write_fits(tmp / "x_true.fits", grid, x_true, bands, "truth")
+            S.write_fits_maps(tmp, grid, x_hat_r[0], x_std_r[0], x_true, bands)
         seconds["report"] = time.perf_counter() - t_start
         return metrics
 

@@ -14,6 +14,7 @@ from moonshine.stages import (
     sunlit_and_seen_from_moon,
     uniform_fit,
     uniform_fit_levels,
+    write_fits_maps,
 )
 
 
@@ -175,3 +176,24 @@ def test_a_fixed_strength_too_small_is_a_value_error_naming_the_field():
     ne = accumulate(row_chunks(A), A @ np.full(grid.n_pix, 0.3), 1e-3)
     with pytest.raises(ValueError, match=r"reconstruction.strength: 1e-30 leaves the "):
         solve(ne, grid, Reconstruction(prior="gaussian", strength=1e-30))
+
+
+def test_fits_maps_place_each_pixel_at_its_longitude_and_latitude(tmp_path):
+    """The FITS cubes' CAR WCS, read by astropy.wcs, puts every pixel centre at the
+    grid's own longitude and latitude (a map that stores them as values)."""
+    from astropy.io import fits
+    from astropy.wcs import WCS
+
+    grid = LatLonGrid(n_lon=12, n_lat=6)
+    lon, lat = np.degrees(grid.lon_rad), np.degrees(grid.lat_rad)
+    write_fits_maps(tmp_path, grid, np.stack([lon, lat]), np.ones((2, grid.n_pix)),
+                    np.zeros((2, grid.n_pix)), ["lon", "lat"])
+    with fits.open(tmp_path / "x_hat.fits") as f:
+        cube, header = f[0].data, f[0].header
+    assert header["BANDS"] == "lon,lat" and header["CONTENT"] == "reconstruction"
+    rows, cols = np.mgrid[:grid.n_lat, :grid.n_lon]
+    world_lon, world_lat = WCS(header).celestial.pixel_to_world_values(cols, rows)
+    np.testing.assert_allclose((cube[0] - world_lon + 180) % 360 - 180, 0, atol=1e-9)
+    np.testing.assert_allclose(cube[1], world_lat, atol=1e-9)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["x_hat.fits", "x_std.fits",
+                                                         "x_true.fits"]
