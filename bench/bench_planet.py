@@ -17,8 +17,9 @@ import numpy as np
 from common import max_rss_mb  # also puts the repository on sys.path
 
 from moonshine.brdf import get_brdf
+from moonshine.constants import AU_KM
 from moonshine.grids import LatLonGrid
-from moonshine.transport.planet import AU_KM, planet_matrix
+from moonshine.transport.planet import planet_matrix
 from tests.geometry import random_geometry
 
 REQUIRED = 1.5e-4

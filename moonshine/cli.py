@@ -145,7 +145,7 @@ def _run(config, cache_dir, until, force, quiet, verbose, scheduler="local", com
             raise KeyboardInterrupt
         log.info("%s: %s in %.2f s (key %s) -> %s", rec["name"],
                  "computed" if rec.get("computed") else "cached", rec["seconds"],
-                 (rec.get("key") or "-")[:16], rec["path"])
+                 rec["key"][:16], rec["path"])
         if not quiet:
             click.echo(_describe_stage(rec))
 

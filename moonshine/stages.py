@@ -42,7 +42,7 @@ def _target(exp):
     return exp.target.body
 
 
-@stage("ephemeris", "2", sections=("observer", "time"))
+@stage("ephemeris", "3", sections=("observer", "time"))
 def ephemeris_stage(ctx, out):
     exp = ctx.exp
     epoch, seconds = time_offsets(exp)
@@ -78,7 +78,7 @@ def observability_summary(attrs):
     return f"{attrs['n_observable']} observable on {attrs['n_nights']} nights ({counts})"
 
 
-@stage("observability", "1", upstream=("ephemeris",), sections=("observability", "time"))
+@stage("observability", "2", upstream=("ephemeris",), sections=("observability", "time"))
 def observability_stage(ctx, out):
     exp, eph = ctx.exp, ctx.inputs["ephemeris"]
     lim = exp.resolved_observability()
@@ -568,7 +568,7 @@ def level_covariances(exp, grid, tr, y_levels, sigma_levels, pool, executor):
     return covs, infos
 
 
-@stage("reconstruct", "5", upstream=("transfer", "observe"),
+@stage("reconstruct", "6", upstream=("transfer", "observe"),
        sections=("reconstruction", "grid"))
 def reconstruct_stage(ctx, out):
     exp = ctx.exp

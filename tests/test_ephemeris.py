@@ -291,6 +291,20 @@ def test_moon_librations_match_astronomy_engine_and_meeus():
     assert lat[0] == pytest.approx(4.20, abs=0.04)
 
 
+def test_moon_orientation_matches_astronomy_engine():
+    """IAU 2009 lunar pole and prime meridian against astronomy-engine's ``RotationAxis``
+    (the same report's coefficients, typed by others), 1900 to 2050: a third transcription
+    beside the code's and ``_formula_angles_moon``'s."""
+    import astronomy
+
+    jd = np.array([2415020.5, 2438000.5, 2451545.0, 2455226.5, 2466000.5, 2469807.5])
+    a0, d0, w = E.moon_orientation(jd)
+    for k, tt in enumerate(jd - 2451545.0):
+        r = astronomy.RotationAxis(astronomy.Body.Moon, astronomy.Time.FromTerrestrialTime(tt))
+        assert (a0[k], d0[k]) == pytest.approx((15.0 * r.ra, r.dec), abs=1e-8)
+        assert (w[k] - r.spin + 180.0) % 360.0 - 180.0 == pytest.approx(0.0, abs=1e-8)
+
+
 def test_mars_orientation_matches_astronomy_engine():
     """IAU 2015 Mars pole and prime meridian against astronomy-engine's ``RotationAxis``
     (the same report's coefficients, typed by others), 1963 to 2040."""

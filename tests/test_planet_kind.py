@@ -240,7 +240,7 @@ ROWS = ["2010-01-29T03:00:00Z,geocenter,V,-1.20,0.01",        # line 2
         "2010-01-29T07:00:00Z,geocenter,V,-1.22,0.01",        # line 6
         "2010-01-29T07:00:00Z,geocenter,730nm,-2.2,0.01",     # line 7: not in scene.bands
         "2010-01-29T09:00:00Z,geocenter,V,-1.22,-0.01",       # line 8: bad
-        "2010-01-30T05:00:00Z,boston,V,-1.21,0.01",           # line 9: Mars low at Boston?
+        "2010-01-30T05:00:00Z,boston,V,-1.21,0.01",           # line 9: Mars high at Boston
         "2010-06-01T05:00:00Z,geocenter,V,-1.21,0.01"]        # line 10: outside the window
 
 

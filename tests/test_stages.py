@@ -188,6 +188,9 @@ def test_fits_maps_place_each_pixel_at_its_longitude_and_latitude(tmp_path):
     lon, lat = np.degrees(grid.lon_rad), np.degrees(grid.lat_rad)
     write_fits_maps(tmp_path, grid, np.stack([lon, lat]), np.ones((2, grid.n_pix)),
                     np.zeros((2, grid.n_pix)), ["lon", "lat"])
+    for name, content, value in (("x_std", "posterior std", 1.0), ("x_true", "truth", 0.0)):
+        with fits.open(tmp_path / f"{name}.fits") as f:
+            assert f[0].header["CONTENT"] == content and np.all(f[0].data == value)
     with fits.open(tmp_path / "x_hat.fits") as f:
         cube, header = f[0].data, f[0].header
     assert header["BANDS"] == "lon,lat" and header["CONTENT"] == "reconstruction"

@@ -10,11 +10,11 @@ block of ``A`` and a block of at most ``VECTOR_BYTES`` of vectors; the client ho
 few ``n_pix``-vectors and the ``n_pix x k`` Nystrom factor.
 
 **Where A lives.**  The transfer stage stores ``A`` (HDF5, read once per operator
-product; 8 bytes per entry, so about 100 GB at 1 degree over a year).  A source that
-recomputes each row from the geometry instead (:class:`KernelRows`) needs no disk but
-costs a whole transfer per product (at 1 degree, about 18 ms per row against 0.5 ms to
-read and apply a stored row on these machines, ``bench/bench_scale.py``); the pipeline
-does not use it.
+product; 8 bytes per entry, so about 100 GB at 1 degree over a decade of 190,000 rows).
+A source that recomputes each row from the geometry instead (:class:`KernelRows`) needs
+no disk but costs a whole transfer per product (at 1 degree, about 18 ms per row against
+0.5 ms to read and apply a stored row on these machines, ``bench/bench_scale.py``); the
+pipeline does not use it.
 
 **Products.**  Rows are split into tasks (:func:`row_groups`; with bins, whole bins
 per task) by rules that depend only on the problem, each task streams its rows in
@@ -89,7 +89,7 @@ from .gaussian import (
 )
 from .marginal import bin_factor
 from .priors import DEFAULT_EXPONENT, gaussian_precision, irls_weights
-from .sparse import DEFAULT_EPS_REL, DEFAULT_SEARCH_ITER, SparseMAP, _BandIRLS, _ridge, band_maps
+from .sparse import DEFAULT_EPS_REL, DEFAULT_SEARCH_ITER, SparseMAP, _BandIRLS, band_maps
 
 #: Memory budget of the normal-equation path, bytes (one n_pix x n_pix float64 matrix).
 DEFAULT_MEMORY_BUDGET = 4e9
@@ -880,7 +880,7 @@ def sparse_map_cg(ne, D, w, strength="auto", *, p=DEFAULT_EXPONENT, eps=None,
     if gaussian is None:
         gaussian = gaussian_posterior_cg(ne, Q, gaussian_strength, ridge=ridge, std=False,
                                          rank=rank, seed=seed)
-    r = _ridge(D, w, ridge)
+    r = ridge_of(Q, ridge)
     products0 = ne.AtA.passes
     out = band_maps(ne, D, w, Q, strength, p, eps, eps_rel, gaussian, tol, max_iter,
                     search_iter, auto_rule, lambda b, eps_b: _BandIRLSCG(

@@ -80,11 +80,6 @@ class SparseMAP:
     gaussian: GaussianPosterior | None = None
 
 
-def _ridge(D, w, ridge):
-    """:func:`.gaussian.ridge_of` the prior precision ``Q = D^T diag(w) D``."""
-    return ridge_of(gaussian_precision(D, w), ridge)
-
-
 def sparse_objective(ne, D, w, x, beta, p=DEFAULT_EXPONENT, eps=0.0, r=0.0):
     """``J_b(x)`` of the module docstring for maps ``x`` (n_bands, n_pix); ``eps`` per band."""
     x = np.atleast_2d(x)
@@ -258,7 +253,7 @@ def sparse_map(ne, D, w, strength="auto", *, p=DEFAULT_EXPONENT, eps=None,
     Q = gaussian_precision(D, w)
     if gaussian is None:
         gaussian = gaussian_posterior(ne, Q, gaussian_strength, ridge=ridge, std=False)
-    r = _ridge(D, w, ridge)
+    r = ridge_of(Q, ridge)
     out = band_maps(ne, D, w, Q, strength, p, eps, eps_rel, gaussian, tol, max_iter,
                     search_iter, auto_rule, lambda b, eps_b: _BandIRLS(
                         ne, b, D, w, p, eps_b, r, gaussian.mean[b]), progress)
