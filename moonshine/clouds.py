@@ -117,7 +117,9 @@ def latent_spectrum(length_km=LENGTH_KM, radius_km=EARTH_RADIUS_KM, tol=1e-9):
 
 
 def latent_covariance(cos_gamma, length_km=LENGTH_KM, radius_km=EARTH_RADIUS_KM):
-    """Correlation of the latent field at angular separation ``arccos(cos_gamma)``."""
+    """Correlation of the latent field at angular separation ``arccos(cos_gamma)``:
+    ``exp(-d^2 / (2 L^2))`` with the chord ``d^2 = 2 R^2 (1 - cos_gamma)`` (km^2), ``L =
+    length_km`` and ``R = radius_km`` (the module docstring, item 1)."""
     chord_km2 = 2.0 * radius_km**2 * (1.0 - np.asarray(cos_gamma))
     return np.exp(-chord_km2 / (2.0 * length_km**2))
 

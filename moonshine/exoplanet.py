@@ -151,7 +151,10 @@ class Spin:
 
 
 def body_to_sky(t_jd, spin, inclination_deg):
-    """Rotation matrices body-fixed -> sky frame, ``(N, 3, 3)``."""
+    """Rotation matrices body-fixed -> sky frame, ``(N, 3, 3)``, at TT Julian dates
+    ``t_jd``: the spin about the body's pole by the prime-meridian angle
+    ``W = prime_meridian + 360 deg (t - epoch) / period`` (sidereal), then the fixed tilt
+    of the pole (obliquity, its azimuth on the orbit, and the orbit's inclination)."""
     t = np.atleast_1d(np.asarray(t_jd, float))
     w = np.radians(spin.prime_meridian_deg) + 2 * np.pi * (t - spin.epoch_jd) * 24.0 / (
         spin.period_h)
@@ -196,7 +199,9 @@ def geometry(t_jd, orbit, spin):
 
 
 def occulted(planet_km, orbit):
-    """Times when the planet is behind the stellar disk (no reflected light reaches us)."""
+    """Times when the planet is behind the stellar disk (no reflected light reaches us):
+    farther than the star (``z < 0``, the observer on +Z) and within ``R_star`` of it
+    in projection; ``planet_km`` ``(N, 3)`` in the sky frame, star at the origin."""
     behind = planet_km[:, 2] < 0
     return behind & (np.hypot(planet_km[:, 0], planet_km[:, 1])
                      < orbit.star_radius_rsun * R_SUN_KM)

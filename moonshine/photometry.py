@@ -105,7 +105,8 @@ class PhotometryError(ValueError):
 
 
 def magnitude_to_flux(magnitude, band):
-    """Relative flux ``F / F_sun(1 AU)`` of an apparent magnitude in ``band``."""
+    """Relative flux ``F / F_sun(1 AU) = 10**(-0.4 (m - m_sun))`` of an apparent
+    magnitude ``m`` in ``band`` (``m_sun``: :data:`SOLAR_MAGNITUDES`)."""
     return 10.0 ** (-0.4 * (np.asarray(magnitude, float) - SOLAR_MAGNITUDES[band]))
 
 

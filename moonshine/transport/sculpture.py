@@ -61,7 +61,9 @@ class Scene:
 
 
 def fibonacci_sphere(n):
-    """``n`` nearly uniform unit vectors ``(n, 3)`` on the golden-angle spiral (equal areas)."""
+    """``n`` nearly uniform unit vectors ``(n, 3)`` on the golden-angle spiral: equal
+    steps in ``z`` give equal areas (Archimedes), the golden angle spreads the longitudes
+    (Gonzalez 2010, Math. Geosci. 42, 49)."""
     k = np.arange(n) + 0.5
     z = 1.0 - 2.0 * k / n
     phi = np.pi * (3.0 - np.sqrt(5.0)) * k
