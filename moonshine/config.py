@@ -40,7 +40,13 @@ _DURATION = re.compile(r"^\s*([-+]?\d+(?:\.\d+)?)\s*([a-z]+)\s*$")
 
 
 class ConfigError(ValueError):
-    """A bad experiment file: the message is one line, for the user."""
+    """A bad experiment file: the message is one line, for the user.  ``field``: the
+    dotted field it names, or None for a check across sections (whose message names
+    the fields itself)."""
+
+    def __init__(self, message, field=None):
+        super().__init__(message)
+        self.field = field
 
 
 class _Loader(yaml.SafeLoader):
@@ -1038,7 +1044,8 @@ _TYPE_MISMATCH = ("model_type", "dict_type", "model_attributes_type", "list_type
 
 
 def format_error(exc, path):
-    """A one-line message for the first error of a pydantic ``ValidationError``."""
+    """A one-line message for the first error of a pydantic ``ValidationError``, and the
+    field it names (None for a check across sections)."""
     errs = exc.errors()
     err = errs[0]
     if err["type"] in _TYPE_MISMATCH:  # a union branch the value's type does not fit:
@@ -1050,16 +1057,16 @@ def format_error(exc, path):
     if err["type"] == "invalid_key" or "[key]" in where:  # YAML keys like 1 or `on` (true)
         where = where[:where.index("[key]") - 1] if "[key]" in where else where[:-1]
         err = {**err, "loc": where, "type": "extra_forbidden"}
-    loc = _loc(err) or "(top level)"
+    loc = _loc(err) or None
     desc = _describe(err)
     if "input" in err and err["type"] != "missing" and not isinstance(err["input"], dict):
         value = err["input"]
         shown = value.isoformat() if isinstance(value, date) else _SHORT.repr(value)
-        text = f"{loc}: {shown} {desc}"
+        text = f"{shown} {desc}"
     else:
-        text = f"{loc}: {desc}"
+        text = desc
     more = f" (and {len(errs) - 1} more)" if len(errs) > 1 else ""
-    return f"{path}: {text}{more}".replace("\n", " ")
+    return f"{path}: {loc + ': ' if loc else ''}{text}{more}".replace("\n", " "), loc
 
 
 def load(path):
@@ -1087,7 +1094,7 @@ def load(path):
     try:
         exp = Experiment.model_validate(data)
     except ValidationError as e:
-        raise ConfigError(format_error(e, path)) from None
+        raise ConfigError(*format_error(e, path)) from None
     exp._base_dir = path.parent
     if exp.time is not None and exp.time.times_file is not None:
         _input_file(path, "time.times_file", exp.time.times_file)

@@ -352,7 +352,7 @@ def _sculpture_error(section):
     with pytest.raises(config.ValidationError) as err:
         config.Experiment.model_validate({"name": "s", "kind": "sculpture",
                                           "sculpture": section})
-    return config.format_error(err.value, "s.yaml")
+    return config.format_error(err.value, "s.yaml")[0]
 
 
 def test_sculpture_section_refuses_unknown_fields():
@@ -447,7 +447,7 @@ def test_sculpture_section_refuses_values_the_run_cannot_use(section, message):
 def test_odd_numbers_and_keys_get_one_short_line(edit, message):
     with pytest.raises(config.ValidationError) as err:
         config.Experiment.model_validate({**GOOD, **edit})
-    text = config.format_error(err.value, "x.yaml")
+    text, _ = config.format_error(err.value, "x.yaml")
     assert message in text and "\n" not in text and len(text) < 200, text
 
 
