@@ -130,7 +130,7 @@ def solve(ex, ds, Q, y, sigma, kind):
     """
     # At least 4 row tasks (both workers busy, as with many rows), else the default size.
     n_rows, n_pix = ds.shape
-    per_task = min(op.TASK_BYTES // (8 * n_pix), max(op.block_rows(n_pix), -(-n_rows // 4)))
+    per_task = min(op.PRODUCT_TASK_BYTES // (8 * n_pix), max(op.block_rows(n_pix), -(-n_rows // 4)))
     with Step(ex) as st:
         t0 = time.perf_counter()
         if kind == "normal":

@@ -40,7 +40,7 @@ import numpy as np
 GEOMETRY_KEYS = ("sun_km", "moon_km", "observer_km", "earth_rot", "moon_rot")
 
 #: Default bytes of ``A`` per transfer task (64 MiB: 129 rows of a 1-degree map).
-TASK_BYTES = 2**26
+TRANSFER_TASK_BYTES = 2**26
 
 #: One numba kernel launch at a time per process: the kernel is already parallel over
 #: times, and numba's workqueue threading layer must not be entered from two threads.
@@ -368,7 +368,7 @@ def _transfer_task(geometry, *, kernel):
     return kernel.rows(geometry)
 
 
-def default_task_rows(n_pix, task_bytes=TASK_BYTES):
+def default_task_rows(n_pix, task_bytes=TRANSFER_TASK_BYTES):
     """Rows per task so that one task's rows of ``A`` (float64) take ``task_bytes``."""
     return max(1, int(task_bytes) // (8 * max(1, int(n_pix))))
 

@@ -78,7 +78,7 @@ import scipy.linalg as sl
 import scipy.sparse as sp
 import scipy.sparse.linalg as spl
 
-from ..executor import LocalExecutor
+from ..executor import LocalExecutor, default_task_rows
 from .gaussian import (
     DEFAULT_RIDGE,
     GaussianPosterior,
@@ -96,7 +96,7 @@ DEFAULT_MEMORY_BUDGET = 4e9
 #: Bytes of A read per block inside a task, and per task; bytes of one block of
 #: vectors in a product (wider blocks are applied in several passes).
 BLOCK_BYTES = 2**25
-TASK_BYTES = 2**28
+PRODUCT_TASK_BYTES = 2**28
 VECTOR_BYTES = 2**26
 #: Nystrom rank of the preconditioner, CG tolerance (relative residual) and cap.
 DEFAULT_RANK = 400
@@ -196,7 +196,7 @@ def as_source(A):
 
 def block_rows(n_pix, block_bytes=BLOCK_BYTES):
     """Rows per read inside a task (about ``block_bytes`` of float64)."""
-    return max(1, int(block_bytes) // (8 * max(1, int(n_pix))))
+    return default_task_rows(n_pix, block_bytes)
 
 
 def row_groups(n_rows, n_pix, bins=None, rows_per_task=None):
@@ -207,7 +207,7 @@ def row_groups(n_rows, n_pix, bins=None, rows_per_task=None):
     about ``rows_per_task`` rows, and ``bin_bounds`` are the bins' row offsets within it.
     Depends only on the problem, never on the executor.
     """
-    step = int(rows_per_task or max(1, TASK_BYTES // (8 * max(1, n_pix))))
+    step = int(rows_per_task or default_task_rows(n_pix, PRODUCT_TASK_BYTES))
     if bins is None:
         return [(lo, min(lo + step, n_rows), None) for lo in range(0, n_rows, step)]
     bins = np.asarray(bins)
