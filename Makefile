@@ -27,7 +27,7 @@ FIG5 := earth-night earth-week earth-month earth-year
 
 figures: $(STAMP)
 	for c in $(FIG5) earth-year-rgb; do $(BIN)/moonshine run configs/$$c.yaml --quiet || exit 1; done
-	$(BIN)/moonshine table $(addprefix results/,$(FIG5)) | tee results/fig5-table.md
+	$(BIN)/moonshine table $(addprefix results/,$(FIG5) earth-year-rgb) | tee results/fig5-table.md
 
 bench: $(STAMP)
 	OPENBLAS_NUM_THREADS=1 $(BIN)/python bench/run.py

@@ -4,6 +4,13 @@ Geometry from the ephemeris module: Boston, 2010-08-03 06:00 UTC.  The matrix is
 paper's: 45 lines x 55 points (2,475 rows), 4 x 4 sub-samples per point, the 75 x 30
 Earth grid (2,250 pixels).  Target: at most 20 s for one experiment's matrix.
 
+Then one band's solve as the reconstruct stage does it, at 60 dB: the Gaussian posterior
+with its evidence-chosen strength, then 30 sparse-prior IRLS steps, on the seen pixels
+with the unseen ones eliminated (moonshine.inference.unseen).  Its baseline is the same
+linear algebra on all 2,250 pixels (the generalized eigendecomposition, the Cholesky
+factor and the inverse diagonal, then each IRLS step's dense Cholesky), timed over
+``--baseline-steps`` steps and scaled to 30; the two maps are compared.
+
 The baseline is plain numpy, one point at a time (vectorized over its sub-samples and
 the sunlit Earth pixels, the horizon ramp written with ``np.where`` and the BRDF from
 ``moonshine.brdf.hapke`` on the pairs that pass the visibility tests); it is timed on
@@ -11,6 +18,7 @@ the sunlit Earth pixels, the horizon ramp written with ``np.where`` and the BRDF
 compared with the kernel's.
 
     .venv/bin/python bench/bench_rim.py [--resolution 0.4] [--baseline-points 60]
+                                        [--baseline-steps 5]
 """
 
 import argparse
@@ -18,10 +26,14 @@ import time
 
 import numba
 import numpy as np
+import scipy.linalg as sl
 
 from moonshine import ephemeris
 from moonshine.brdf import hapke
 from moonshine.grids import LatLonGrid
+from moonshine.inference import accumulate, gaussian_posterior, gaussian_precision, sparse_map
+from moonshine.inference.gaussian import _inverse_diagonal, prior_precision
+from moonshine.inference.priors import irls_weights
 from moonshine.transport import rim
 from moonshine.transport.earthshine import solar_flux
 
@@ -77,10 +89,53 @@ def baseline_rows(samples, sun_km, earth_rot, grid, rows):
     return out
 
 
+def baseline_solve(AtA, Aty, Q, D, w, alpha, beta, p, eps, r, steps):
+    """The full-size system: eigh, Cholesky and inverse diagonal, then ``steps`` IRLS
+    steps.  Returns ``(map, seconds before the steps, seconds per step)``."""
+    t0 = time.perf_counter()
+    Qp, _ = prior_precision(Q)
+    sl.eigh(AtA, Qp, check_finite=False)
+    L = sl.cholesky(AtA + alpha * Qp, lower=True, check_finite=False)
+    _inverse_diagonal(L)
+    x = sl.cho_solve((L, True), Aty, check_finite=False)
+    t1 = time.perf_counter()
+    for _ in range(steps):
+        c = irls_weights(D @ x, p, eps)
+        M = AtA + 2 * beta * (gaussian_precision(D, w * c).toarray() + r * np.eye(len(x)))
+        x = sl.cho_solve((sl.cholesky(M, lower=True, check_finite=False), True), Aty)
+    return x, t1 - t0, (time.perf_counter() - t1) / steps
+
+
+def bench_solve(A, grid, steps):
+    """One band's reconstruction at 60 dB, eliminated vs full size (module docstring)."""
+    rng = np.random.default_rng(0)
+    x = 0.3 + 0.1 * grid.normals[:, 2] + 0.05 * rng.random(grid.n_pix)
+    y0 = A @ x
+    sigma = y0.max() / 1e3
+    ne = accumulate([(slice(None), A)], y0 + sigma * rng.normal(size=len(y0)), sigma)
+    D, w = grid.differences()
+    Q = gaussian_precision(D, w)
+    n_seen = int(np.count_nonzero(np.diagonal(ne.AtA) > 0))
+    t0 = time.perf_counter()
+    g = gaussian_posterior(ne, Q, "auto")
+    s = sparse_map(ne, D, w, 1e-3, gaussian=g, tol=-1, max_iter=30)
+    t_ours = time.perf_counter() - t0
+    print(f"  {f'solve on {n_seen} seen of {grid.n_pix} pixels (30 steps)':<44} {t_ours:.2f} s")
+    xb, t_fixed, t_step = baseline_solve(ne.AtA, ne.Aty[:, 0], Q, D, w, g.alpha, s.beta[0],
+                                         s.p, s.eps[0], g.ridge, steps)
+    t_full = t_fixed + 30 * t_step
+    print(f"  {f'full-size baseline ({steps} steps, scaled to 30)':<44} {t_full:.2f} s")
+    print(f"  {'speed-up over the baseline':<44} {t_full / t_ours:.1f} x")
+    xs = sparse_map(ne, D, w, 1e-3, gaussian=g, tol=-1, max_iter=steps).x[0]
+    print(f"  {f'max |baseline - ours| / max x after {steps} steps':<44} "
+          f"{np.max(np.abs(xb - xs)) / np.max(np.abs(xs)):.2e}")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--resolution", type=float, default=0.4, help="arcsec (0.4 or 0.07)")
     ap.add_argument("--baseline-points", type=int, default=60)
+    ap.add_argument("--baseline-steps", type=int, default=5)
     args = ap.parse_args()
 
     t = ephemeris.timescale().utc(2010, 8, 3, 6, 0, [0.0])
@@ -115,6 +170,7 @@ def main():
     print(f"  {f'numpy baseline ({len(rows)} rows, scaled to {n_rows})':<44} {t_base:.2f} s")
     print(f"  {'speed-up over the baseline':<44} {t_base / t_mat:.1f} x")
     print(f"  {'max |baseline - kernel| / max A':<44} {err:.2e}")
+    bench_solve(A, grid, args.baseline_steps)
 
 
 if __name__ == "__main__":

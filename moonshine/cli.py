@@ -198,6 +198,8 @@ def _result_summary(path):
         if "uniform_fit" in m:
             head += (" (a uniform map fitted to the data: "
                      f"{num(m['uniform_fit']['psnr_db'], '.2f')} dB)")
+    if "headline_run" in m:
+        head += f" for {m['headline_run']}"
     runs = len(m.get("runs", []))
     return head + (f"; {runs} runs in metrics.json" if runs else "") + "; figures in " + \
         str(Path(path).parent / "figures")
@@ -329,9 +331,14 @@ def _interrupted(signum, frame):
 @click.argument("config", type=click.Path(readable=False))
 def validate(config):
     """Check an experiment file and print what it will run."""
-    from .pipeline import chain
+    from .pipeline import chain, check_inputs
 
     exp = _load(config)
+    _one_line_warnings()
+    try:
+        check_inputs(exp)
+    except ValueError as e:
+        _fail(str(e))
     click.echo(f"{config}: valid {exp.kind} experiment '{exp.name}'; stages: "
                f"{' -> '.join(chain(exp))}")
 

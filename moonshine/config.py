@@ -4,11 +4,13 @@ Every field is validated on load; a bad value becomes a :class:`ConfigError`
 whose one-line message names the file, the field, the value and what is allowed.
 """
 
+import difflib
 import math
 import numbers
 import os
 import re
 import reprlib
+import typing
 from datetime import date, datetime, timezone
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -178,7 +180,8 @@ def parse_utc(value):
     dt = dt.replace(tzinfo=timezone.utc) if dt.tzinfo is None else dt.astimezone(timezone.utc)
     lo, hi = EPHEMERIS_SPAN
     if not lo <= dt <= hi:
-        raise ValueError(f"is outside the DE421 ephemeris span ({lo:%Y} to {hi:%Y})")
+        raise ValueError(f"is outside {lo:%Y-%m-%d} to {hi:%Y-%m-%d}, the whole years of the "
+                         "DE421 ephemeris (1899-07-29 to 2053-10-09)")
     return dt
 
 
@@ -1004,11 +1007,49 @@ _BOUNDS = {"less_than_equal": "<=", "greater_than_equal": ">=", "less_than": "<"
            "greater_than": ">"}
 
 
+def _models_in(annotation):
+    """The models an annotation can hold (through Optional, unions, lists, Annotated)."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return [annotation]
+    return [m for a in typing.get_args(annotation) for m in _models_in(a)]
+
+
+def _section_keys(loc):
+    """The keys of the section at ``loc`` (a pydantic location), or None if unresolved."""
+    by_name = {c.__name__: c for c in Strict.__subclasses__()}
+    model = Experiment
+    for p in loc:
+        if isinstance(p, int):
+            continue
+        tagged = [by_name[n] for n in re.findall(r"\w+", p) if n in by_name]
+        if tagged:  # a union branch's tag, e.g. function-after[_one_kind(), Observer]
+            model = tagged[-1]
+        elif model is not None and p in model.model_fields:
+            found = _models_in(model.model_fields[p].annotation)
+            model = found[0] if len(found) == 1 else None  # resolved by the branch's tag
+        else:
+            return None
+    return sorted(model.model_fields) if model is not None else None
+
+
+def _unknown_key(err):
+    """``is not a known key``, with the section's keys and the nearest one.  A key YAML
+    read as a number or boolean is the error's input, its ``loc`` the section."""
+    section, key = ((err["loc"], err["input"]) if err.get("key_is_input")
+                    else (err["loc"][:-1], err["loc"][-1]))
+    allowed = _section_keys(section)
+    if not allowed:
+        return "is not a known key"
+    near = difflib.get_close_matches(str(key), allowed, n=1, cutoff=0.6)
+    hint = f"did you mean {near[0]}? " if near else ""
+    return f"is not a known key ({hint}allowed: {', '.join(allowed)})"
+
+
 def _describe(err):
     """One readable phrase for a pydantic error."""
     kind, msg, ctx = err["type"], err["msg"], err.get("ctx") or {}
     if kind == "extra_forbidden":
-        return "is not a known key"
+        return _unknown_key(err)
     if kind == "missing":
         return "is required"
     if kind in _BOUNDS:
@@ -1056,16 +1097,20 @@ def format_error(exc, path):
     where = err["loc"]
     if err["type"] == "invalid_key" or "[key]" in where:  # YAML keys like 1 or `on` (true)
         where = where[:where.index("[key]") - 1] if "[key]" in where else where[:-1]
-        err = {**err, "loc": where, "type": "extra_forbidden"}
+        err = {**err, "loc": where, "type": "extra_forbidden", "key_is_input": True}
     loc = _loc(err) or None
     desc = _describe(err)
     if "input" in err and err["type"] != "missing" and not isinstance(err["input"], dict):
         value = err["input"]
-        shown = value.isoformat() if isinstance(value, date) else _SHORT.repr(value)
+        shown = (value.isoformat().replace("+00:00", "Z") if isinstance(value, date)
+                 else _SHORT.repr(value))
         text = f"{shown} {desc}"
     else:
         text = desc
-    more = f" (and {len(errs) - 1} more)" if len(errs) > 1 else ""
+    others = [_loc(e) for e in errs if e["type"] not in _TYPE_MISMATCH]
+    others = list(dict.fromkeys(o for o in others if o and not (  # not this field's own
+        loc and (o == loc or o.startswith((loc + ".", loc + "["))))))
+    more = f" (also wrong: {', '.join(others)})" if others else ""
     return f"{path}: {loc + ': ' if loc else ''}{text}{more}".replace("\n", " "), loc
 
 

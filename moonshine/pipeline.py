@@ -190,6 +190,15 @@ def report_status(exp, key):
     return "hit" if isinstance(data, dict) and data.get("report_key") == key else "miss"
 
 
+def check_inputs(exp):
+    """Refuse a bad input file before any stage runs, cached or not (``ValueError``): the
+    planet kind's photometry file is read whole, its skipped rows reported once."""
+    if exp.kind == "planet" and getattr(exp, "observations", None) is not None:
+        from .stages_planet import load_observations
+
+        load_observations(exp)
+
+
 def run(exp, cache_dir, until=None, force=False, progress=None, summary=None, executor=None):
     """Run the experiment's stages up to ``until``; return per-stage records.
 
@@ -207,6 +216,7 @@ def run(exp, cache_dir, until=None, force=False, progress=None, summary=None, ex
         from .stages import check_replaceable
 
         check_replaceable(results_dir(exp), exp.name, cache_dir)  # before the work, not after
+    check_inputs(exp)
     rows = [r for r in plan(exp, cache) if r["name"] in names]
     keys = {r["name"]: r["key"] for r in rows}
     paths, records = {}, []

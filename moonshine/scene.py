@@ -29,8 +29,8 @@ def _as_dict(section):
 
 
 def band_names(body):
-    """Band names a body's truth map accepts: gray, r, g, b; Mars adds ``MARS_BANDS``."""
-    return COLOR_BANDS + (MARS_BANDS if body == "mars" else ())
+    """Band names a body's truth map accepts: gray, r, g, b; for Mars ``MARS_BANDS`` first."""
+    return MARS_BANDS + COLOR_BANDS if body == "mars" else COLOR_BANDS
 
 
 def truth_map(source, grid, bands=("gray",), body="earth", base_dir=None):

@@ -23,6 +23,7 @@ image at that ``sigma``.
 """
 
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -183,8 +184,12 @@ def evaluate(section, psnr_db_list, seed):
             rng = np.random.default_rng([int(seed), k, m])
             y = clean[name] + sigma * rng.standard_normal(clean[name].shape)
             t0 = time.perf_counter()
-            sols = reconstruct(scenes[name].A, y, sigma, D, w, cfg["priors"], cfg["strength"],
-                               cfg["exponent"], cfg["max_iter"])
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                sols = reconstruct(scenes[name].A, y, sigma, D, w, cfg["priors"],
+                                   cfg["strength"], cfg["exponent"], cfg["max_iter"])
+            for c in dict.fromkeys(str(c.message) for c in caught):  # say which run
+                warnings.warn(f"sculpture {name} at {float(level):g} dB: {c}", stacklevel=2)
             dt = (time.perf_counter() - t0) / len(sols)
             for prior, (xh, info) in sols.items():
                 x_hat[(name, float(level), prior)] = xh
@@ -202,8 +207,12 @@ def evaluate(section, psnr_db_list, seed):
         "n_observations": {n: int(s.A.shape[0]) for n, s in scenes.items()},
         "settings": cfg,
     }
-    if recon:
-        metrics["psnr_db"], metrics["pearson_r"] = recon[0]["psnr_db"], recon[0]["pearson_r"]
+    if recon:  # the top-level scores (moonshine table) are the first reconstruction's
+        first = recon[0]
+        metrics["psnr_db"], metrics["pearson_r"] = first["psnr_db"], first["pearson_r"]
+        metrics["headline_run"] = (f"{first['scene']}, {first['noise_psnr_db']:g} dB, "
+                                   f"{first['prior']} prior: the first of {len(recon)} "
+                                   "reconstructions (all in figures/sculpture_table.md)")
     metrics["seconds"] = time.perf_counter() - t_start
     arrays = {"x_true": x_true, "spectra": spectra, "x_hat": x_hat, "scenes": scenes,
               "grid": grid}

@@ -568,7 +568,7 @@ def level_covariances(exp, grid, tr, y_levels, sigma_levels, pool, executor):
     return covs, infos
 
 
-@stage("reconstruct", "6", upstream=("transfer", "observe"),
+@stage("reconstruct", "7", upstream=("transfer", "observe"),
        sections=("reconstruction", "grid"))
 def reconstruct_stage(ctx, out):
     exp = ctx.exp
@@ -837,7 +837,7 @@ def write_fits(path, grid, x, band_names, what):
     return path
 
 
-@stage("report", "8", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
+@stage("report", "9", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
                                  "reconstruct"), sections=("output",))
 def report_stage(ctx, out):
     import time
@@ -1054,7 +1054,7 @@ def publish(final, build, experiment):
 
 # --- sculpture ----------------------------------------------------------------------
 
-@stage("sculpture", "3", sections=("sculpture", "noise"))
+@stage("sculpture", "4", sections=("sculpture", "noise"))
 def sculpture_stage(ctx, out):
     """Sec. 2 / Fig. 1: transfer spectra and reconstructions of synthetic scenes."""
     from .sculpture_analysis import run as run_sculpture

@@ -91,11 +91,13 @@ def _planet_stage(name, version, upstream=(), sections=()):
 
 # --- ephemeris ---------------------------------------------------------------------------
 
-def load_observations(exp):
+def load_observations(exp, warn=True):
     """The experiment's photometry file as :class:`moonshine.photometry.Photometry`.
 
     Rows outside ``time.start .. time.stop`` are counted, not used.  Without
-    ``observations.strict`` bad rows are skipped with a warning naming them.
+    ``observations.strict`` bad rows are skipped, with a warning naming them if ``warn``
+    (:func:`moonshine.pipeline.check_inputs` gives it once, before any stage).  A band of
+    ``scene.bands`` with no usable row is a ``ValueError``.
     """
     from .config import parse_utc
     from .scene import band_names
@@ -104,7 +106,7 @@ def load_observations(exp):
     phot = photometry.read_photometry(
         observations_path(exp), band_names(exp.scene.body), strict=exp.observations.strict,
         span=(parse_utc(t.start), parse_utc(t.stop)))
-    if phot.problems:
+    if phot.problems and warn:
         shown = "; ".join(phot.messages(5))
         more = f" (and {len(phot.problems) - 5} more)" if len(phot.problems) > 5 else ""
         warnings.warn(f"skipped {len(phot.problems)} bad row(s) of {phot.path}: {shown}{more}",
@@ -112,6 +114,14 @@ def load_observations(exp):
     if not len(phot.line):
         raise ValueError(f"{phot.path}: no usable rows inside the time window "
                          f"{t.start} .. {t.stop}")
+    # A band needs a measured value (or, to be simulated, a stated uncertainty).
+    valued = phot.rel_sigma if exp.observations.simulate else phot.flux
+    present = set(phot.band[np.isfinite(valued)])
+    missing = [b for b in exp.scene.bands if b not in present]
+    if missing:
+        raise ValueError(f"scene.bands: {', '.join(missing)} ha{'s' if len(missing) == 1 else 've'}"
+                         f" no usable row in {phot.path} (its bands: "
+                         f"{', '.join(sorted(present)) or 'none'}); list only those bands")
     return phot
 
 
@@ -121,7 +131,7 @@ def planet_ephemeris_stage(ctx, out):
     exp = ctx.exp
     if exp.observations is None:
         return S.ephemeris_stage(ctx, out)
-    phot = load_observations(exp)
+    phot = load_observations(exp, warn=False)
     instants = sorted(set(zip(phot.utc, phot.observatory, strict=True)))
     where = {key: i for i, key in enumerate(instants)}
     ts = ephemeris.timescale()
@@ -457,7 +467,7 @@ def write_runs(out, x_hat, x_std, n_used, runs, diags):
     out.attrs["diagnostics"] = json.dumps(S._json_safe(diags))
 
 
-@stage("reconstruct", "2", upstream=("transfer", "observe"),
+@stage("reconstruct", "3", upstream=("transfer", "observe"),
        sections=("reconstruction", "grid"), kinds=KIND)
 def planet_reconstruct_stage(ctx, out):
     exp = ctx.exp
@@ -479,8 +489,9 @@ def planet_reconstruct_stage(ctx, out):
         for b, band in enumerate(bands):
             ok = np.isfinite(y[b]) & np.isfinite(sig[b]) & (sig[b] > 0)
             if not ok.any():
-                raise ValueError(f"band {band}: no observations in run {desc} (every time "
-                                 "rejected, or the band is missing from the photometry file)")
+                what = ", ".join(f"{k} {v}" for k, v in desc.items() if v is not None)
+                raise ValueError(f"band {band}: no observation left in run ({what}) after "
+                                 "the observability limits and the sampling")
             ne = band_normal_equations(A, rows[ok], y[b][ok], sig[b][ok])
             xh, xs, d = S.solve(ne, grid, exp.reconstruction, bar.update)
             x_hat[r, b], x_std[r, b] = xh[0], xs[0]
@@ -602,7 +613,7 @@ def _tables(folder, runs):
     (folder / "runs.md").write_text("\n".join(md) + "\n")
 
 
-@stage("report", "6", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
+@stage("report", "7", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
                                  "reconstruct"), sections=("output",), kinds=KIND)
 def planet_report_stage(ctx, out):
     import time

@@ -133,10 +133,12 @@ def test_table_of_metrics(tmp_path):
     r = run_cli("table", "--runs", d, cwd=tmp_path)
     assert r.returncode == 0 and "| 3 | 1.000 | 0.500 |" in r.stdout
     (d / "metrics.json").write_text('{"runs": [{"n": 3, "psnr_db": 1.0, "pearson_r": 0.5, '
-                                    '"std_calibration": {"within_1_std": 0.25, "rms_z": 4}}]}')
+                                    '"std_calibration": {"within_1_std": 0.25, '
+                                    '"within_2_std": 0.5, "rms_z": 4}}]}')
     r = run_cli("table", "--runs", d, cwd=tmp_path)
-    assert r.stdout.splitlines()[::2] == ["| n | psnr_db | pearson_r | within_1_std | rms_z |",
-                                          "| 3 | 1.000 | 0.500 | 0.250 | 4 |"]
+    assert r.stdout.splitlines()[::2] == [
+        "| n | psnr_db | pearson_r | within_1_std | within_2_std | rms_z |",
+        "| 3 | 1.000 | 0.500 | 0.250 | 0.500 | 4 |"]
 
 
 def test_quiet_dask_local_keeps_stderr_empty(tmp_path):

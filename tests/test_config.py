@@ -451,6 +451,41 @@ def test_odd_numbers_and_keys_get_one_short_line(edit, message):
     assert message in text and "\n" not in text and len(text) < 200, text
 
 
+def _message(edit):
+    with pytest.raises(config.ValidationError) as err:
+        config.Experiment.model_validate({**GOOD, **edit})
+    return config.format_error(err.value, "x.yaml")[0]
+
+
+@pytest.mark.parametrize("edit, message", [
+    # The section's keys, and the nearest one, are named; through a union branch too.
+    ({"observabilty": {}}, "observabilty: is not a known key (did you mean observability? "
+                           "allowed: grid, kind, name, noise, observability, observations, "
+                           "observer, output, plan, reconstruction, scene, sculpture, target, "
+                           "time)"),
+    ({"observer": {"site": "boston", "latitude_deg": 42}},
+     "observer.latitude_deg: 42 is not a known key (did you mean lat_deg? allowed: "
+     "elevation_m, lat_deg, lon_deg, site)"),
+    ({"noise": {"psnrdb": 60}}, "noise.psnrdb: 60 is not a known key (did you mean psnr_db?"),
+    ({"noise": {1: 60}}, "noise: 1 is not a known key (allowed: psnr_db, realizations, seed)"),
+])
+def test_unknown_keys_name_the_keys_allowed(edit, message):
+    assert message in _message(edit)
+
+
+def test_every_wrong_field_is_named_not_counted():
+    # The observer's other union branch (a list of sites) is not a second mistake.
+    text = _message({"observer": {"site": "bostn"}, "noise": {"psnrdb": 60}, "colour": 1})
+    assert text.startswith("x.yaml: observer.site: 'bostn' must be"), text
+    assert text.endswith("(also wrong: noise.psnrdb, colour)"), text
+
+
+def test_a_time_outside_the_ephemeris_is_shown_as_written():
+    text = _message({"time": {**GOOD["time"], "start": "2050-06-01T00:00:00Z"}})
+    assert ("time.start: '2050-06-01T00:00:00Z' is outside 1900-01-01 to 2050-01-01, the "
+            "whole years of the DE421 ephemeris (1899-07-29 to 2053-10-09)") in text, text
+
+
 def test_sculpture_section_stores_whole_numbers_as_ints():
     cfg = config.Sculpture.model_validate(
         {"grid": {"nside": 2.0}, "coded": {"faces": 2.0}, "strength": 1e-3}).model_dump()

@@ -11,11 +11,16 @@ from moonshine.inference import accumulate, gaussian_posterior, gaussian_precisi
 from moonshine.inference.gaussian import EvidenceSpectrum, prior_precision, strength_scale
 from moonshine.metrics import psnr_db
 
+#: Pixels of the 6 x 4 grid the data never see (zero columns of ``A``): a latitude row
+#: and one pixel inside the seen ones, each held by the prior alone.
+HIDDEN = (*range(6), 15)
 
-def small_problem(n_obs=40, n_lon=6, n_lat=4, n_bands=2, seed=0):
+
+def small_problem(n_obs=40, n_lon=6, n_lat=4, n_bands=2, seed=0, hidden=()):
     rng = np.random.default_rng(seed)
     grid = LatLonGrid(n_lon, n_lat)
     A = rng.random((n_obs, grid.n_pix))
+    A[:, list(hidden)] = 0.0
     x = rng.random((n_bands, grid.n_pix))
     sigma = np.array([0.05, 0.3, 1.0][:n_bands])
     y = x @ A.T + sigma[:, None] * rng.normal(size=(n_bands, n_obs))
@@ -47,9 +52,10 @@ def test_accumulate_streams_an_hdf5_dataset(tmp_path):
     np.testing.assert_allclose(ne.Aty[:, 0], A.T @ y[0], rtol=1e-13)
 
 
+@pytest.mark.parametrize("hidden", [(), HIDDEN])
 @pytest.mark.parametrize("ridge", [1e-6, 0.1])
-def test_posterior_equals_dense_textbook_formula(ridge):
-    grid, A, y, sigma = small_problem()
+def test_posterior_equals_dense_textbook_formula(ridge, hidden):
+    grid, A, y, sigma = small_problem(hidden=hidden)
     ne = accumulate(row_chunks(A, 16), y, sigma)
     Q = gaussian_precision(*grid.differences())
     post = gaussian_posterior(ne, Q, 0.3, ridge=ridge)
@@ -65,8 +71,9 @@ def test_posterior_equals_dense_textbook_formula(ridge):
         assert np.isclose(post.lam[b], lam)
 
 
-def test_log_evidence_equals_dense_marginal_likelihood():
-    grid, A, y, sigma = small_problem(n_obs=30)
+@pytest.mark.parametrize("hidden", [(), HIDDEN])
+def test_log_evidence_equals_dense_marginal_likelihood(hidden):
+    grid, A, y, sigma = small_problem(n_obs=30, hidden=hidden)
     ne = accumulate(row_chunks(A), y, sigma)
     Q = gaussian_precision(*grid.differences())
     Qp, _ = prior_precision(Q, 0.01)
@@ -81,8 +88,9 @@ def test_log_evidence_equals_dense_marginal_likelihood():
             assert np.isclose(got[b], ref, rtol=1e-8)
 
 
-def test_auto_strength_maximizes_the_dense_evidence():
-    grid, A, y, sigma = small_problem(n_obs=30, n_bands=1)
+@pytest.mark.parametrize("hidden", [(), HIDDEN])
+def test_auto_strength_maximizes_the_dense_evidence(hidden):
+    grid, A, y, sigma = small_problem(n_obs=30, n_bands=1, hidden=hidden)
     ne = accumulate(row_chunks(A), y, sigma)
     Q = gaussian_precision(*grid.differences())
     post = gaussian_posterior(ne, Q, "auto", ridge=0.01)

@@ -49,7 +49,7 @@ def test_magnitude_round_trip_and_relative_error():
 
 BAD_CASES = [  # (row, expected reason fragment)
     ("1963-02-31T21:30:00Z,le-houga,V,-1.35,,0.0098", "utc '1963-02-31T21:30:00Z'"),
-    ("1850-01-01T00:00:00Z,le-houga,V,-1.35,,0.0098", "outside the DE421"),
+    ("1850-01-01T00:00:00Z,le-houga,V,-1.35,,0.0098", "the whole years of the DE421"),
     ("1963-02-04T21:30:00Z,pic-du-midi,V,-1.35,,0.0098", "unknown observatory 'pic-du-midi'"),
     ("1963-02-04T21:30:00Z,le-houga,R,-1.35,,0.0098", "unknown band 'R'"),
     ("1963-02-04T21:30:00Z,le-houga,B,,-2e-11,1e-13", "negative flux"),

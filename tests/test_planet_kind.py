@@ -292,6 +292,28 @@ def test_strict_photometry_refuses_the_file(tmp_path):
         run_to(photometry_config(tmp_path, ROWS, strict=True), tmp_path, until="ephemeris")
 
 
+def test_validate_reads_the_photometry_file(tmp_path):
+    """`moonshine validate` refuses what `run` would: a strict file with a bad row."""
+    r = run_cli("validate", photometry_config(tmp_path, ROWS, strict=True))
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert r.stderr.strip().splitlines() == [
+        f"error: {tmp_path / 'phot.csv'}: 1 bad row(s), file refused (observations.strict): "
+        "line 8: uncertainty -0.01 must be > 0"]
+
+
+def test_a_band_without_usable_rows_is_refused_before_any_stage(tmp_path):
+    """B has only a gap (line 5): refused on `validate` and before `run` writes anything,
+    naming the band and the bands the file has."""
+    path = photometry_config(tmp_path, ROWS[:1] + ROWS[2:4])
+    for args in (("validate",), ("run", "--cache-dir", tmp_path / "cache")):
+        r = run_cli(args[0], path, *args[1:])
+        assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+        assert r.stderr.strip().splitlines()[-1] == (
+            f"error: scene.bands: B has no usable row in {tmp_path / 'phot.csv'} (its bands: "
+            "V); list only those bands")
+    assert not (tmp_path / "cache").exists() and not (tmp_path / "results").exists()
+
+
 def test_editing_the_photometry_file_recomputes(tmp_path):
     path = photometry_config(tmp_path, ROWS[:3])
     first = run_to(path, tmp_path, until="ephemeris")["ephemeris"]

@@ -163,7 +163,10 @@ SMALL = {
 
 def test_run_small(tmp_path):
     levels = [30.0, 70.0]
-    m = sa.run(SMALL, levels, seed=2, figures_dir=tmp_path)
+    # The pinhole's dim 30 dB image makes the evidence want the smoothest map: the
+    # warning says which run.
+    with pytest.warns(UserWarning, match=r"^sculpture pinhole at 30 dB: evidence maximum"):
+        m = sa.run(SMALL, levels, seed=2, figures_dir=tmp_path)
     json.dumps(m)  # JSON-ready
     spec = [r for r in m["runs"] if "energy_first9" in r]
     rec = [r for r in m["runs"] if "noise_psnr_db" in r]
@@ -171,6 +174,9 @@ def test_run_small(tmp_path):
     assert len(rec) == 4 * len(levels) * 2
     for r in spec:
         assert {"energy_first9", "effective_rank", "condition_number", "light_per_pixel"} <= set(r)
+    # The top-level scores (`moonshine table`) say which of the runs they are.
+    assert (m["psnr_db"], m["pearson_r"]) == (rec[0]["psnr_db"], rec[0]["pearson_r"])
+    assert m["headline_run"].startswith(f"sphere, 30 dB, gaussian prior: the first of {len(rec)}")
     # Same absolute sigma for every scene at a noise level (referenced to the sphere).
     for lv in levels:
         assert len({r["sigma"] for r in rec if r["noise_psnr_db"] == lv}) == 1

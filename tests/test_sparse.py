@@ -63,9 +63,13 @@ def test_recorded_objective_equals_direct_evaluation():
     assert np.isclose(res.objective[0][-1], direct, rtol=1e-10)
 
 
-def test_converged_map_is_stationary():
+@pytest.mark.parametrize("hidden", [[], [*range(5), *range(50, 62)]])
+def test_converged_map_is_stationary(hidden):
     # Gradient of J (from A directly): A^T (A x - y) + beta D^T (w p z (z^2 + eps^2)^(p/2 - 1)).
+    # ``hidden`` samples have zero columns in A (an end and an inner block): their values
+    # come from the eliminated prior (moonshine.inference.unseen), the gradient is the full one.
     x_true, A, y, noise = blur_problem()
+    A[:, hidden] = 0.0
     D, w = chain(len(x_true))
     ne = accumulate(row_chunks(A), y, noise)
     warm = gaussian_posterior(ne, gaussian_precision(D, w), 0.1, std=False)

@@ -43,6 +43,8 @@ import scipy.sparse as sp
 from scipy.linalg import blas, lapack
 from scipy.optimize import minimize_scalar
 
+from .unseen import Elimination, unseen_pixels
+
 DEFAULT_RIDGE = 1e-6
 AUTO_STRENGTHS = np.logspace(-8, 4, 121)
 
@@ -186,16 +188,24 @@ def strength_scale(ne, Q):
 
 @dataclass
 class EvidenceSpectrum:
-    """Generalized eigen-solution ``AtA v_k = s_k Q' v_k`` and ``c = V^T Aty``."""
+    """Generalized eigen-solution ``AtA v_k = s_k Q' v_k`` and ``c = V^T Aty``.
+
+    Solved on the seen pixels with the unseen ones eliminated (:mod:`.unseen`): the
+    eigenvalues are those of the full problem less its ``n_unseen`` zeros, whose ``c``
+    vanish, so every sum of the log evidence is unchanged.
+    """
 
     s: np.ndarray
     c: np.ndarray
     ne: NormalEquations
 
     @classmethod
-    def from_normal_equations(cls, ne, Qp):
-        s, V = sl.eigh(ne.AtA, Qp, check_finite=False)
-        return cls(np.clip(s, 0.0, None), V.T @ ne.Aty, ne)
+    def from_normal_equations(cls, ne, Qp, elimination=None):
+        """``Qp`` (dense or sparse) is ``Q'``; ``elimination`` its
+        :class:`.unseen.Elimination` if already made."""
+        el = elimination or Elimination(Qp, unseen_pixels(ne.AtA))
+        s, V = sl.eigh(el.seen(ne.AtA), el.S, check_finite=False)
+        return cls(np.clip(s, 0.0, None), V.T @ ne.Aty[el.s], ne)
 
     def log_evidence(self, alpha):
         """Log evidence (n_alpha, n_bands) for ``alpha`` values (see module docstring)."""
@@ -233,16 +243,25 @@ class GaussianPosterior:
     curve: tuple | None = None
 
 
-def choose_strength(ne, Q, ridge=DEFAULT_RIDGE, strengths=AUTO_STRENGTHS):
+def seen_prior(ne, Q, ridge=DEFAULT_RIDGE):
+    """``Q' = Q + r I`` (sparse, ``r`` of :func:`ridge_of`) eliminated to the pixels the
+    data see (:mod:`.unseen`): ``(Elimination, r)``."""
+    r = ridge_of(Q, ridge)
+    Qp = sp.csr_matrix(Q) + r * sp.identity(Q.shape[0], format="csr")
+    return Elimination(Qp, unseen_pixels(ne.AtA)), r
+
+
+def choose_strength(ne, Q, ridge=DEFAULT_RIDGE, strengths=AUTO_STRENGTHS, elimination=None):
     """Type-II ML strength shared by all bands.
 
     Evaluates the summed log evidence on the grid ``strengths`` (dimensionless),
-    then refines the best point by a bounded scalar search in log strength.
+    then refines the best point by a bounded scalar search in log strength;
+    ``elimination``: :func:`seen_prior`'s, if already made.
     Returns ``(strength, log_evidence per band, (strengths, curve))``.
     """
-    Qp, _ = prior_precision(Q, ridge)
+    el = elimination or seen_prior(ne, Q, ridge)[0]
     scale = strength_scale(ne, Q)
-    spec = EvidenceSpectrum.from_normal_equations(ne, Qp)
+    spec = EvidenceSpectrum.from_normal_equations(ne, None, el)
     strengths = np.asarray(strengths, float)
     curve = spec.log_evidence(strengths * scale).sum(axis=1)
     k = int(np.argmax(curve))
@@ -264,17 +283,37 @@ def choose_strength(ne, Q, ridge=DEFAULT_RIDGE, strengths=AUTO_STRENGTHS):
     return best, spec.log_evidence(best * scale)[0], (strengths, curve)
 
 
+def _inverse_factor(L):
+    """``L^-1`` of a lower triangular ``L`` (LAPACK ``trtri``)."""
+    Linv, info = lapack.dtrtri(L, lower=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"dtrtri failed: info={info}")
+    return np.tril(Linv)
+
+
 def _inverse_diagonal(L):
     """``diag(M^-1)`` from the lower Cholesky factor ``M = L L^T``.
 
     ``M^-1 = L^-T L^-1``, so the diagonal is the column sums of squares of ``L^-1``
-    (one triangular inverse, LAPACK ``trtri``; no general inverse of ``M``).
+    (one triangular inverse; no general inverse of ``M``).
     """
-    Linv, info = lapack.dtrtri(L, lower=1)
-    if info != 0:
-        raise np.linalg.LinAlgError(f"dtrtri failed: info={info}")
-    Linv = np.tril(Linv)
+    Linv = _inverse_factor(L)
     return np.einsum("ki,ki->i", Linv, Linv)
+
+
+def _posterior_variance(L, el, alpha):
+    """``diag(M^-1)`` (n_pix,) for ``M = AtA + alpha Q'``: on the seen pixels from the
+    factor ``L`` of their block ``AtA_ss + alpha S``, on the unseen ones by
+    :meth:`.unseen.Elimination.unseen_variance`."""
+    Linv = _inverse_factor(L)
+    var_s = np.einsum("ki,ki->i", Linv, Linv)
+    if not len(el.u):
+        return var_s
+    Lb = Linv[:, el.b]
+    var = np.empty(el.n)
+    var[el.s] = var_s
+    var[el.u] = el.unseen_variance(Lb.T @ Lb, alpha)
+    return var
 
 
 def gaussian_posterior(ne, Q, strength="auto", *, ridge=DEFAULT_RIDGE, std=True,
@@ -287,20 +326,20 @@ def gaussian_posterior(ne, Q, strength="auto", *, ridge=DEFAULT_RIDGE, std=True,
     :func:`prior_precision`.  Returns a :class:`GaussianPosterior`.
     """
     log_ev = curve = None
+    el, r = seen_prior(ne, Q, ridge)
     if isinstance(strength, str):
         if strength != "auto":
             raise ValueError(f"strength must be 'auto' or a number, got {strength!r}")
-        strength, log_ev, curve = choose_strength(ne, Q, ridge, strengths)
+        strength, log_ev, curve = choose_strength(ne, Q, ridge, strengths, el)
     strength = float(strength)
-    scale = strength_scale(ne, Q)
-    alpha = strength * scale
-    Qp, r = prior_precision(Q, ridge)
-    M = ne.AtA + alpha * Qp
+    alpha = strength * strength_scale(ne, Q)
+    M = alpha * el.S
+    M += el.seen(ne.AtA)
     L = sl.cholesky(M, lower=True, overwrite_a=True, check_finite=False)
-    mean = sl.cho_solve((L, True), ne.Aty, check_finite=False).T
+    mean = el.expand(sl.cho_solve((L, True), ne.Aty[el.s], check_finite=False).T)
     x_std = None
     if std:
-        x_std = ne.sigma[:, None] * np.sqrt(_inverse_diagonal(L))[None, :]
+        x_std = ne.sigma[:, None] * np.sqrt(_posterior_variance(L, el, alpha))[None, :]
     return GaussianPosterior(
         mean=mean,
         std=x_std,

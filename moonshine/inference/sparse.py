@@ -14,9 +14,10 @@ minimizes the quadratic majorizer of :mod:`.priors` at the current iterate::
     (AtA + 2 beta [D^T diag(w c(z_k)) D + r I]) x_{k+1} = Aty_b
 
 so ``J_b`` never increases (Hunter & Lange 2004).  Only the prior term changes
-between iterations: ``AtA`` is reused and each step is one Cholesky of an
-``n_pix x n_pix`` matrix.  The weights depend on the band's own map, so bands
-are solved one after the other (the objective separates over bands).
+between iterations: ``AtA`` is reused and each step is one Cholesky of the seen
+pixels' block, the unseen ones (zero columns of ``A``) eliminated exactly
+(:mod:`.unseen`).  The weights depend on the band's own map, so bands are solved one
+after the other (the objective separates over bands).
 
 ``eps`` default: ``1e-3`` times the peak-to-peak range of the band's warm start
 (differences much smaller than that are treated as quadratic).
@@ -37,6 +38,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg as sl
+import scipy.sparse as sp
 from scipy.optimize import brentq
 from scipy.special import gammaln
 
@@ -48,6 +50,7 @@ from .gaussian import (
     strength_scale,
 )
 from .priors import DEFAULT_EXPONENT, gaussian_precision, irls_weights, sparse_penalty
+from .unseen import Elimination, unseen_pixels
 
 DEFAULT_EPS_REL = 1e-3
 DEFAULT_SEARCH_ITER = 10  # IRLS steps per trial strength of the discrepancy search
@@ -130,7 +133,6 @@ class _BandIRLS:
     def __init__(self, ne, b, D, w, p, eps, r, x_ref):
         self.ne, self.b, self.D, self.w = ne, b, D, w
         self.p, self.eps, self.r = p, eps, r
-        self.diag = np.diag_indices(ne.n_pix)
         # chi2 about a reference map: the rounding of y^T y - 2 x.A^T y + x^T A^T A x
         # (~1e-16 y^T y) then offsets every recorded objective alike, so their
         # differences (the monotone decrease) stay exact to rounding of their own size.
@@ -139,6 +141,7 @@ class _BandIRLS:
         self.chi2_ref = float(ne.yty[b] - 2.0 * self.x_ref @ ne.Aty[:, b]
                               + self.x_ref @ self.Hx_ref)
         self.g_ref = ne.Aty[:, b] - self.Hx_ref
+        self._seen = None  # (unseen pixels, AtA_ss, Aty_s): made by the first step
 
     def chi2(self, x):
         d = x - self.x_ref
@@ -153,14 +156,22 @@ class _BandIRLS:
         return self.chi2(x) / self.ne.sigma[self.b] ** 2
 
     def step(self, x, beta):
-        """Minimizer of the quadratic majorizer at ``x``."""
+        """Minimizer of the quadratic majorizer at ``x``, solved on the seen pixels with
+        the unseen ones eliminated (:mod:`.unseen`)."""
         c = irls_weights(self.D @ x, self.p, self.eps)
-        lap = gaussian_precision(self.D, self.w * c).tocoo()
-        M = self.ne.AtA.copy()
-        M[lap.row, lap.col] += 2.0 * beta * lap.data  # CSR -> COO indices are unique
-        M[self.diag] += 2.0 * beta * self.r
+        n = len(x)
+        P = 2.0 * beta * (gaussian_precision(self.D, self.w * c)
+                          + self.r * sp.identity(n, format="csr"))
+        if self._seen is None:
+            u = unseen_pixels(self.ne.AtA)
+            el = Elimination(P, u)
+            self._seen = u, el.seen(self.ne.AtA), self.ne.Aty[el.s, self.b]
+        else:
+            el = Elimination(P, self._seen[0])
+        M = el.S
+        M += self._seen[1]
         L = sl.cholesky(M, lower=True, overwrite_a=True, check_finite=False)
-        return sl.cho_solve((L, True), self.ne.Aty[:, self.b], check_finite=False)
+        return el.expand(sl.cho_solve((L, True), self._seen[2], check_finite=False))
 
     def run(self, x, beta, tol, max_iter, progress=None):
         """Iterate from ``x`` until the relative objective decrease is below ``tol``.
