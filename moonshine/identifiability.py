@@ -166,7 +166,8 @@ def resolution_figure(path, grid, res, title=""):
     shown = norm[np.argmax(norm, axis=0), np.arange(grid.n_pix)] if len(psf) else \
         np.zeros(grid.n_pix)
     plots.map_panel(axes[1], grid, shown, "point-spreads of the marked pixels (columns of "
-                    "R, each / its peak)", cmap="magma", vmin=-0.2, vmax=1, label="relative")
+                    "R, each / its peak; blue: negative lobes)", cmap="RdBu_r", vmin=-1, vmax=1,
+                    label="relative")
     colours = plt.get_cmap("tab10")
     for i, p in enumerate(res["pixels"]):
         axes[1].plot(lon[p], lat[p], "x", color=colours(i % 10), ms=8, mew=2)

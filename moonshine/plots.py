@@ -70,16 +70,22 @@ def _metric_text(m):
     return f"PSNR {m['psnr_db']:.1f} dB, r = {m['pearson_r']:.3f}, SSIM {m['ssim']:.3f}"
 
 
-def maps_figure(path, grid, x_true, x_hat, x_std, coverage, metrics, band="gray", seen=None):
-    """Truth, reconstruction, |error|, posterior std and coverage of one band, one panel."""
+def maps_figure(path, grid, x_true, x_hat, x_std, coverage, metrics, band="gray", scored=None,
+                note=""):
+    """Truth, reconstruction, |error|, posterior std and coverage of one band, one panel.
+
+    ``scored``: the pixels scored (:data:`moonshine.metrics.COVERAGE_RULE`), or None;
+    ``note``: what the maps are (e.g. one realization of several), for the title.
+    """
     vmax = float(np.nanpercentile(x_true, 99.5)) or 1.0
     fig, axes = plt.subplots(2, 3, figsize=(15, 6.4), constrained_layout=True)
     map_panel(axes[0, 0], grid, x_true, f"truth ({band})", vmin=0, vmax=vmax, label="albedo")
     map_panel(axes[0, 1], grid, x_hat, f"reconstruction: {_metric_text(metrics)}",
               vmin=0, vmax=vmax, label="albedo")
     err = np.abs(x_hat - x_true)
-    mean_err = np.mean(err[seen] if seen is not None else err)
-    map_panel(axes[0, 2], grid, err, f"absolute error (mean {mean_err:.3f} over seen pixels)",
+    mean_err = np.mean(err[scored] if scored is not None else err)
+    where = "the scored pixels" if scored is not None else "all pixels"
+    map_panel(axes[0, 2], grid, err, f"absolute error (mean {mean_err:.3f} over {where})",
               cmap="magma", vmin=0, vmax=float(np.percentile(err, 99)) or None, label="albedo")
     if x_std is not None:
         map_panel(axes[1, 0], grid, x_std, "posterior std", cmap="viridis",
@@ -87,13 +93,18 @@ def maps_figure(path, grid, x_true, x_hat, x_std, coverage, metrics, band="gray"
     else:
         axes[1, 0].axis("off")
     cov = coverage / coverage.max() if coverage.max() > 0 else coverage
-    map_panel(axes[1, 1], grid, cov, "coverage (relative contribution; tan = never seen)",
-              cmap="inferno", vmin=0, vmax=1, mask=coverage > 0)
-    if seen is not None:
-        map_panel(axes[1, 2], grid, x_hat, "reconstruction over seen pixels", vmin=0, vmax=vmax,
-                  mask=seen, label="albedo")
+    n_seen = int(np.count_nonzero(coverage > 0))
+    map_panel(axes[1, 1], grid, cov, f"coverage: {n_seen} of {grid.n_pix} pixels seen "
+              "(tan: never)", cmap="inferno", vmin=0, vmax=1, mask=coverage > 0,
+              label="relative contribution")
+    if scored is not None:
+        map_panel(axes[1, 2], grid, x_hat, f"reconstruction over the {int(scored.sum())} "
+                  "pixels scored (coverage above 1e-3 of its maximum)", vmin=0, vmax=vmax,
+                  mask=scored, label="albedo")
     else:
         axes[1, 2].axis("off")
+    if note:
+        fig.suptitle(note, fontsize=10)
     return _save(fig, path)
 
 
@@ -104,8 +115,9 @@ def single_map(path, grid, values, title, cmap="gray", vmin=None, vmax=None, lab
     return _save(fig, path)
 
 
-def rgb_figure(path, grid, x_true, x_hat, metrics):
-    """Truth and reconstruction as RGB composites (bands r, g, b), same stretch."""
+def rgb_figure(path, grid, x_true, x_hat, metrics, note=""):
+    """Truth and reconstruction as RGB composites (bands r, g, b), same stretch; ``note``
+    as in :func:`maps_figure`."""
     scale = float(np.percentile(x_true, 99.5)) or 1.0
     fig, axes = plt.subplots(1, 2, figsize=(14, 3.8), constrained_layout=True)
     for ax, x, title in ((axes[0], x_true, "truth (RGB)"),
@@ -114,6 +126,8 @@ def rgb_figure(path, grid, x_true, x_hat, metrics):
         ax.imshow(img, extent=grid.extent_deg, origin="upper", aspect="auto",
                   interpolation="nearest")
         degree_axes(ax, title)
+    if note:
+        fig.suptitle(note, fontsize=10)
     return _save(fig, path)
 
 
@@ -122,31 +136,38 @@ def _dates(utc):
             for s in utc]
 
 
-def light_curve_figure(path, utc, y, y_pred, sigma, unit="W m$^{-2}$ sr$^{-1}$"):
-    """Observed and predicted single-pixel brightness against time, and the residual."""
+def light_curve_figure(path, utc, y, y_pred, sigma, unit="W m$^{-2}$ sr$^{-1}$",
+                       quantity="radiance", title="", sigma_name="sigma"):
+    """Observed and predicted single-pixel brightness against time, and the residual.
+
+    ``quantity``: what ``y`` is (radiance for a pixel of the Moon, flux for a planet);
+    ``title``: what the curve is, before its counts; ``sigma_name``: what ``sigma`` is.
+    """
     t = _dates(utc)
     fig, (a0, a1) = plt.subplots(2, 1, figsize=(11, 5.2), sharex=True, height_ratios=[3, 1.3],
                                  constrained_layout=True)
     ms = 4 if len(t) < 2000 else 1
     a0.plot(t, y, ".", ms=ms, color="0.3", label="observed y")
     a0.plot(t, y_pred, ".", ms=ms * 0.6, color="tab:orange", label="predicted A x_hat")
-    a0.set_ylabel(f"radiance ({unit})", fontsize=8)
+    a0.set_ylabel(f"{quantity} ({unit})", fontsize=8)
     a0.legend(fontsize=8, markerscale=4)
     res = (np.asarray(y) - np.asarray(y_pred)) / sigma
     a1.plot(t, res, ".", ms=ms, color="tab:blue")
     a1.axhline(0, color="k", lw=0.5)
-    a1.set_ylabel("residual / sigma", fontsize=8)
+    a1.set_ylabel(f"residual / {sigma_name.split(' (')[0]}", fontsize=8)  # the title qualifies
     rms = np.sqrt(np.mean(res**2))
-    a0.set_title(f"light curve: {len(t)} observations, residual rms {rms:.2f} sigma", fontsize=9)
+    a0.set_title(f"{title or 'light curve'}: {len(t)} observations, residual rms {rms:.2f} "
+                 f"{sigma_name}", fontsize=9)
     fig.autofmt_xdate()
     return _save(fig, path)
 
 
-def visibility_figure(path, grid, x_true, rows, labels):
+def visibility_figure(path, grid, x_true, rows, labels, title=""):
     """Fig. 4: the part of the Earth both sunlit and seen from the Moon at a few instants.
 
     ``rows`` (k, n_pix) are rows of ``A`` (a pixel contributes where its entry is
-    positive); each is drawn over the truth map, its weight as a colour.
+    positive); each is drawn over the truth map, its weight as a colour; ``title``: which
+    instants these are.
     """
     k = len(rows)
     fig, axes = plt.subplots(1, k, figsize=(5.2 * k, 2.9), constrained_layout=True, squeeze=False)
@@ -160,6 +181,8 @@ def visibility_figure(path, grid, x_true, rows, labels):
         degree_axes(ax, f"{label}: {np.mean(row > 0) * 100:.0f}% of pixels contribute")
         cb = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02)
         cb.set_label("relative weight", fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=10)
     return _save(fig, path)
 
 

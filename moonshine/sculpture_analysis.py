@@ -431,8 +431,10 @@ def maps_figure(metrics, arrays, path, prior="sparse"):
     for i, name in enumerate(names):
         ax = axes[i, 0]
         if i == 0:
-            ax.imshow(grid.to_image(x_true), **show)
+            im = ax.imshow(grid.to_image(x_true), **show)
             ax.set_title("true lighting", fontsize=9)
+            ax.set_xlabel("longitude, 360 deg", fontsize=7)
+            ax.set_ylabel("latitude, z up", fontsize=7)
         else:
             ax.axis("off")
         for j, lv in enumerate(levels):
@@ -445,6 +447,8 @@ def maps_figure(metrics, arrays, path, prior="sparse"):
                 ax.set_title(f"{name} @ {lv:g} dB: {r['psnr_db']:.1f} dB", fontsize=8)
         for ax in axes[i]:
             ax.set_xticks([]), ax.set_yticks([])
+    fig.colorbar(im, ax=axes, shrink=0.5, pad=0.02).set_label(
+        "incident radiance (arbitrary units)", fontsize=8)
     fig.suptitle(f"lighting reconstructions ({prior} prior); columns: noise PSNR "
                  f"(reference {metrics['noise_reference']})", fontsize=10)
     fig.savefig(path, dpi=110, bbox_inches="tight")

@@ -702,19 +702,24 @@ def sunlit_and_seen_from_moon(grid, sun_km, moon_km, earth_rot):
 
 
 def _fig4_regions(eph, grid):
-    """Fig. 4 at the paper's instants when the run covers them, else at three spread instants."""
+    """Fig. 4 at the paper's instants when the run covers them, else at three spread
+    instants: ``(rows, labels, title)``."""
     stamps = np.array([s.decode() for s in eph["utc"][:]])
     when = np.array([s[:-1] for s in stamps], dtype="datetime64[s]")  # drop the "Z"
     picks = [int(np.argmin(np.abs(when - np.datetime64(u[:-1])))) for u in FIG4_UTC
              if stamps[0] <= u <= stamps[-1]]
+    title = "the paper's three instants (Fig. 4)"
     if len(picks) < 3:
         picks = [int(q * (len(stamps) - 1)) for q in (1 / 6, 1 / 2, 5 / 6)]
+        title = "three instants of this run (it does not cover the paper's Fig. 4 instants)"
     rows = [sunlit_and_seen_from_moon(grid, eph["sun_km"][i], eph["moon_km"][i],
                                       eph["earth_rot"][i]) for i in picks]
-    return rows, [stamps[i] for i in picks]
+    return rows, [stamps[i] for i in picks], title
 
 
-def write_figures(fig_dir, exp, grid, tr, eph, ob, x_true, x_hat, x_std, met, seen):
+def write_figures(fig_dir, exp, grid, tr, eph, ob, x_true, x_hat, x_std, met, scored, note=""):
+    """The maps, coverage, light curve and Fig. 4 panels of one reconstruction; ``note``
+    says which one it is when the run holds several (a noise level, a variant)."""
     from . import plots
 
     bands = exp.scene.bands
@@ -724,7 +729,7 @@ def write_figures(fig_dir, exp, grid, tr, eph, ob, x_true, x_hat, x_std, met, se
         sfx = "" if len(bands) == 1 else f"_{band}"
         per_band, _ = score(x_hat[b], x_true[b], grid, coverage)
         plots.maps_figure(fig_dir / f"maps{sfx}.png", grid, x_true[b], x_hat[b], x_std[b],
-                          coverage, per_band, band, seen)
+                          coverage, per_band, band, scored, note)
         plots.single_map(fig_dir / f"truth{sfx}.png", grid, x_true[b], f"truth ({band})",
                          vmin=0, vmax=vmax, label="albedo")
         plots.single_map(fig_dir / f"reconstruction{sfx}.png", grid, x_hat[b],
@@ -735,20 +740,25 @@ def write_figures(fig_dir, exp, grid, tr, eph, ob, x_true, x_hat, x_std, met, se
         plots.single_map(fig_dir / f"posterior_std{sfx}.png", grid, x_std[b],
                          f"posterior std ({band})", cmap="viridis", vmin=0, label="albedo")
     plots.single_map(fig_dir / "coverage.png", grid, coverage / max(coverage.max(), 1e-300),
-                     f"coverage: {int(seen.sum())} of {grid.n_pix} pixels seen (tan: never)",
+                     f"coverage: {int(np.sum(coverage > 0))} of {grid.n_pix} pixels seen, "
+                     f"{int(scored.sum())} scored (above 1e-3 of the maximum); tan: never seen",
                      cmap="inferno", vmin=0, vmax=1, mask=coverage > 0, label="relative")
     if set(bands) >= {"r", "g", "b"}:
         order = [bands.index(c) for c in "rgb"]
-        plots.rgb_figure(fig_dir / "rgb.png", grid, x_true[order], x_hat[order], met)
+        plots.rgb_figure(fig_dir / "rgb.png", grid, x_true[order], x_hat[order], met, note)
     A = tr["A"]
     ti = tr["time_index"][:]
     if len(ti) > 1:
         y, sig = ob["y"][0], ob["sigma"][0]
         y_pred = np.concatenate([Ac @ x_hat[0] for _, Ac in row_chunks(A)])
+        cloudy = "y_mean_clean" in ob  # the clouds' variance is not in sigma
         plots.light_curve_figure(fig_dir / "light_curve.png", eph["utc"][:][ti], y, y_pred, sig,
-                                 unit=tr.attrs.get("unit", "").split(" per")[0])
-        rows, labels = _fig4_regions(eph, grid)
-        plots.visibility_figure(fig_dir / "visible_regions.png", grid, x_true[0], rows, labels)
+                                 unit=tr.attrs.get("unit", "").split(" per")[0], title=note,
+                                 sigma_name="white-noise sigma (clouds not included)"
+                                 if cloudy else "sigma")
+        rows, labels, title = _fig4_regions(eph, grid)
+        plots.visibility_figure(fig_dir / "visible_regions.png", grid, x_true[0], rows, labels,
+                                title)
 
 
 def cloud_statistics(sc, ob, bins, grid):
@@ -837,7 +847,7 @@ def write_fits(path, grid, x, band_names, what):
     return path
 
 
-@stage("report", "9", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
+@stage("report", "10", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
                                  "reconstruct"), sections=("output",))
 def report_stage(ctx, out):
     import time
@@ -900,8 +910,13 @@ def report_stage(ctx, out):
 
             resolution_figure(tmp / "figures" / "resolution.png", grid, res)
         if exp.output.figures:
+            what = ["(f) nightly clouds marginalized"] if "x_hat_variants" in rc else []
+            if len(levels) > 1:
+                what.append(f"noise {levels[0]:g} dB, the first of {len(levels)} levels")
+            if exp.noise.realizations > 1:
+                what.append(f"noise draw 0 of {exp.noise.realizations}")
             write_figures(tmp / "figures", exp, grid, tr, eph, ob, x_true, x_hat_l[0],
-                          x_std_l[0], runs[0], seen)
+                          x_std_l[0], runs[0], seen, "; ".join(what))
             if "x_hat_variants" in rc:
                 from . import plots
 
@@ -1054,7 +1069,7 @@ def publish(final, build, experiment):
 
 # --- sculpture ----------------------------------------------------------------------
 
-@stage("sculpture", "4", sections=("sculpture", "noise"))
+@stage("sculpture", "5", sections=("sculpture", "noise"))
 def sculpture_stage(ctx, out):
     """Sec. 2 / Fig. 1: transfer spectra and reconstructions of synthetic scenes."""
     from .sculpture_analysis import run as run_sculpture

@@ -613,7 +613,7 @@ def _tables(folder, runs):
     (folder / "runs.md").write_text("\n".join(md) + "\n")
 
 
-@stage("report", "7", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
+@stage("report", "8", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
                                  "reconstruct"), sections=("output",), kinds=KIND)
 def planet_report_stage(ctx, out):
     import time
@@ -786,17 +786,19 @@ def _figures(folder, exp, grid, eph, tr, ob, x_true, x_hat_r, x_std_r, runs, res
     labels = [_run_label(d) for _, _, d in runs]
     # One row of maps: the truth and every run (the paper's Fig. 8 layout).
     n = len(runs) + 1
-    fig, axes = plt.subplots(1, n, figsize=(3.6 * n, 2.5), constrained_layout=True,
+    fig, axes = plt.subplots(1, n, figsize=(3.6 * n, 2.8), constrained_layout=True,
                              squeeze=False)
-    plots.map_panel(axes[0, 0], grid, x_true[main], f"truth ({band})", vmin=0, vmax=vmax)
+    plots.map_panel(axes[0, 0], grid, x_true[main], f"truth ({band})", vmin=0, vmax=vmax,
+                    label="albedo")
     for ax, r, lab in zip(axes[0, 1:], range(len(runs)), labels, strict=True):
         m = results[r]["bands"][band] if "bands" in results[r] else results[r]
         k = results[r].get("realizations", 1)
         plots.map_panel(ax, grid, x_hat_r[r, main], f"{lab}\nPSNR {m['psnr_db']:.1f}"
                         f"{_spread_text(results[r], 'psnr_db', band)} dB, r {m['pearson_r']:.2f}"
                         f"{_spread_text(results[r], 'pearson_r', band)}"
-                        + (f" (mean of {k})" if k > 1 else f", SSIM {m['ssim']:.2f}"),
-                        vmin=0, vmax=vmax)
+                        + (f"\nmean +- one draw's std over {k} draws; map: draw 0" if k > 1
+                           else f", SSIM {m['ssim']:.2f}"),
+                        vmin=0, vmax=vmax, label="albedo")
     plots._save(fig, folder / "runs.png")
     # Longitude profiles (latitudes -30..30) of the truth and each run.
     fig, ax = plt.subplots(figsize=(8, 3.4), constrained_layout=True)
@@ -815,17 +817,21 @@ def _figures(folder, exp, grid, eph, tr, ob, x_true, x_hat_r, x_std_r, runs, res
     for r, (_, _, d) in enumerate(runs):
         cov, _, seen, _ = cover[r]
         m = single[r]["bands"][band] if "bands" in single[r] else single[r]
+        k = results[r].get("realizations", 1)
         plots.maps_figure(folder / f"maps_{_slug(d)}.png", grid, x_true[main], x_hat_r[r, main],
-                          x_std_r[r, main], cov, m, band, seen)
+                          x_std_r[r, main], cov, m, band, seen,
+                          f"{labels[r]}: draw 0 of {k} (the means are in runs.png)" if k > 1
+                          else labels[r])
     # Fig. 7(a, b): where the light comes from, for the first run.
     cov, frac, seen, rows = cover[0]
     fig, axes = plt.subplots(1, 3, figsize=(16, 3.3), constrained_layout=True)
     plots.map_panel(axes[0], grid, frac, "fraction of observations in which a pixel is lit "
-                    "and visible", cmap="inferno", vmin=0, vmax=1, mask=cov > 0)
+                    "and visible", cmap="inferno", vmin=0, vmax=1, mask=cov > 0,
+                    label="fraction")
     per_area = cov / grid.solid_angle
     plots.map_panel(axes[1], grid, per_area / max(per_area.max(), 1e-300),
                     "contribution per unit area (relative)", cmap="inferno", vmin=0, vmax=1,
-                    mask=cov > 0)
+                    mask=cov > 0, label="relative")
     lat = np.degrees(grid.lat_rad)
     rings, ring = np.unique(np.round(lat, 6), return_inverse=True)  # one bar per latitude row
     share = np.bincount(ring, cov) / max(cov.sum(), 1e-300)
@@ -853,7 +859,8 @@ def _figures(folder, exp, grid, eph, tr, ob, x_true, x_hat_r, x_std_r, runs, res
         y_pred = np.asarray(tr["A"][rows[ok]]) @ x_hat_r[0, main]
         utc = eph["utc"][:][tr["time_index"][:][rows[ok]]]
         plots.light_curve_figure(folder / "light_curve.png", utc, y[main][ok], y_pred,
-                                 sig[main][ok], unit="W m$^{-2}$")
+                                 sig[main][ok], unit="W m$^{-2}$", quantity="flux",
+                                 title=f"band {band}, run {labels[0]}")
     if len(bands) > 1:
         _band_figures(folder, grid, bands, x_true, x_hat_r[0], single[0])
 
@@ -876,7 +883,7 @@ def _band_figures(folder, grid, bands, x_true, x_hat, res):
             m = res["bands"][band]
             title = band if what == "truth" else (f"{band}: r {m['pearson_r']:.2f}, profile r "
                                                   f"{m['lon_profile_r']:.2f}")
-            plots.map_panel(ax, grid, x[b], title, vmin=0, vmax=vmax)
+            plots.map_panel(ax, grid, x[b], title, vmin=0, vmax=vmax, label="albedo")
         plots._save(fig, folder / f"bands_{what}.png")
     if {"730nm", "V", "B"} <= set(bands):
         order = [bands.index(b) for b in ("730nm", "V", "B")]
@@ -886,8 +893,6 @@ def _band_figures(folder, grid, bands, x_true, x_hat, res):
             img = np.clip(np.moveaxis(grid.to_image(x[order]), 0, -1) / scale, 0, 1)
             ax.imshow(img, extent=grid.extent_deg, origin="upper", aspect="auto",
                       interpolation="nearest")
-            ax.set_title(f"{title}: false colour (730 nm, V, B) as (R, G, B), one common "
-                         "scale", fontsize=9)
-            ax.set_xlabel("longitude (deg E)", fontsize=8)
-            ax.set_ylabel("latitude (deg)", fontsize=8)
+            plots.degree_axes(ax, f"{title}: false colour (730 nm, V, B) as (R, G, B), one "
+                              "common scale")
         plots._save(fig, folder / "false_colour.png")

@@ -296,7 +296,8 @@ def _limb_inset(ax, tr, radius_arcsec, n_show=12):
 
     line = tr["line"][:]
     mid = int(np.median(line))
-    sel = np.flatnonzero(line == mid)[:n_show]
+    on_line = np.flatnonzero(line == mid)
+    sel = on_line[:n_show]
     c = tr["sky_arcsec"][:][sel]
     sub = tr["sub_sky_arcsec"][:][sel].reshape(-1, 2)
     res = float(tr["depth_arcsec"][sel[1]]) if len(sel) > 1 else 1.0
@@ -318,8 +319,9 @@ def _limb_inset(ax, tr, radius_arcsec, n_show=12):
     ins.set_aspect("equal")
     ins.set_xticks([])
     ins.set_yticks([])
-    ins.set_title(f"line {mid}: {len(c)} points {res:g}\" apart",
-                  fontsize=7, color="w", pad=2)
+    ins.set_title(f"line {mid}: the first {len(c)} of {len(on_line)} points, {res:g}\" apart",
+                  fontsize=7, color="w", pad=2,
+                  bbox={"facecolor": "black", "alpha": 0.75, "pad": 1.5, "edgecolor": "none"})
     for side in ins.spines.values():
         side.set_color("lime")
 
