@@ -173,9 +173,11 @@ def resolution_figure(path, grid, res, title=""):
         axes[1].plot(lon[p], lat[p], "x", color=colours(i % 10), ms=8, mew=2)
         axes[0].plot(lon[p], lat[p], "x", color=colours(i % 10), ms=6, mew=1.5)
         if grid.kind == "latlon":
-            img = grid.to_image(norm[i])
-            xs = np.linspace(-180, 180, grid.n_lon, endpoint=False) + 180.0 / grid.n_lon
+            # Three copies side by side, so that a contour across +-180 deg closes.
+            img = np.tile(grid.to_image(norm[i]), 3)
+            xs = np.linspace(-540, 540, 3 * grid.n_lon, endpoint=False) + 180.0 / grid.n_lon
             ys = np.linspace(90, -90, grid.n_lat, endpoint=False) - 90.0 / grid.n_lat
             axes[1].contour(xs, ys, img, levels=[0.5], colors=[colours(i % 10)],
                             linewidths=1)
+    axes[1].set_xlim(-180, 180)
     return plots._save(fig, path)

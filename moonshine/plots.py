@@ -71,17 +71,18 @@ def _metric_text(m):
 
 
 def maps_figure(path, grid, x_true, x_hat, x_std, coverage, metrics, band="gray", scored=None,
-                note=""):
+                note="", vmin=0.0):
     """Truth, reconstruction, |error|, posterior std and coverage of one band, one panel.
 
     ``scored``: the pixels scored (:data:`moonshine.metrics.COVERAGE_RULE`), or None;
-    ``note``: what the maps are (e.g. one realization of several), for the title.
+    ``note``: what the maps are (e.g. one realization of several), for the title;
+    ``vmin``: the albedo at black.
     """
     vmax = float(np.nanpercentile(x_true, 99.5)) or 1.0
     fig, axes = plt.subplots(2, 3, figsize=(15, 6.4), constrained_layout=True)
-    map_panel(axes[0, 0], grid, x_true, f"truth ({band})", vmin=0, vmax=vmax, label="albedo")
+    map_panel(axes[0, 0], grid, x_true, f"truth ({band})", vmin=vmin, vmax=vmax, label="albedo")
     map_panel(axes[0, 1], grid, x_hat, f"reconstruction: {_metric_text(metrics)}",
-              vmin=0, vmax=vmax, label="albedo")
+              vmin=vmin, vmax=vmax, label="albedo")
     err = np.abs(x_hat - x_true)
     mean_err = np.mean(err[scored] if scored is not None else err)
     where = "the scored pixels" if scored is not None else "all pixels"
@@ -99,7 +100,7 @@ def maps_figure(path, grid, x_true, x_hat, x_std, coverage, metrics, band="gray"
               label="relative contribution")
     if scored is not None:
         map_panel(axes[1, 2], grid, x_hat, f"reconstruction over the {int(scored.sum())} "
-                  "pixels scored (coverage above 1e-3 of its maximum)", vmin=0, vmax=vmax,
+                  "pixels scored (coverage above 1e-3 of its maximum)", vmin=vmin, vmax=vmax,
                   mask=scored, label="albedo")
     else:
         axes[1, 2].axis("off")

@@ -613,7 +613,7 @@ def _tables(folder, runs):
     (folder / "runs.md").write_text("\n".join(md) + "\n")
 
 
-@stage("report", "8", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
+@stage("report", "9", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
                                  "reconstruct"), sections=("output",), kinds=KIND)
 def planet_report_stage(ctx, out):
     import time
@@ -770,6 +770,12 @@ def _spread_text(res, key, band=None):
     return f" +- {sp['std']:.2f}" if sp else ""
 
 
+def _grey_range(x):
+    """``(vmin, vmax)`` of a map's grey scale: the truth's 0.5 and 99.5 percentiles."""
+    lo, hi = (float(v) for v in np.percentile(x, [0.5, 99.5]))
+    return (lo, hi) if hi > lo else (0.0, hi or 1.0)
+
+
 def _figures(folder, exp, grid, eph, tr, ob, x_true, x_hat_r, x_std_r, runs, results, cover,
              single=None):
     """Figures of the runs: ``results`` label the row of maps (means over realizations,
@@ -782,13 +788,15 @@ def _figures(folder, exp, grid, eph, tr, ob, x_true, x_hat_r, x_std_r, runs, res
     bands = list(exp.scene.bands)
     main = main_band(bands)
     band = bands[main]
-    vmax = float(np.percentile(x_true[main], 99.5)) or 1.0
+    # The truth's own range (Mars's albedo spans about 0.08-0.32): a scale from 0 would
+    # leave half the grey levels unused; the colour bars' arrows mark what it clips.
+    vmin, vmax = _grey_range(x_true[main])
     labels = [_run_label(d) for _, _, d in runs]
     # One row of maps: the truth and every run (the paper's Fig. 8 layout).
     n = len(runs) + 1
     fig, axes = plt.subplots(1, n, figsize=(3.6 * n, 2.8), constrained_layout=True,
                              squeeze=False)
-    plots.map_panel(axes[0, 0], grid, x_true[main], f"truth ({band})", vmin=0, vmax=vmax,
+    plots.map_panel(axes[0, 0], grid, x_true[main], f"truth ({band})", vmin=vmin, vmax=vmax,
                     label="albedo")
     for ax, r, lab in zip(axes[0, 1:], range(len(runs)), labels, strict=True):
         m = results[r]["bands"][band] if "bands" in results[r] else results[r]
@@ -798,7 +806,7 @@ def _figures(folder, exp, grid, eph, tr, ob, x_true, x_hat_r, x_std_r, runs, res
                         f"{_spread_text(results[r], 'pearson_r', band)}"
                         + (f"\nmean +- one draw's std over {k} draws; map: draw 0" if k > 1
                            else f", SSIM {m['ssim']:.2f}"),
-                        vmin=0, vmax=vmax, label="albedo")
+                        vmin=vmin, vmax=vmax, label="albedo")
     plots._save(fig, folder / "runs.png")
     # Longitude profiles (latitudes -30..30) of the truth and each run.
     fig, ax = plt.subplots(figsize=(8, 3.4), constrained_layout=True)
@@ -821,7 +829,7 @@ def _figures(folder, exp, grid, eph, tr, ob, x_true, x_hat_r, x_std_r, runs, res
         plots.maps_figure(folder / f"maps_{_slug(d)}.png", grid, x_true[main], x_hat_r[r, main],
                           x_std_r[r, main], cov, m, band, seen,
                           f"{labels[r]}: draw 0 of {k} (the means are in runs.png)" if k > 1
-                          else labels[r])
+                          else labels[r], vmin=vmin)
     # Fig. 7(a, b): where the light comes from, for the first run.
     cov, frac, seen, rows = cover[0]
     fig, axes = plt.subplots(1, 3, figsize=(16, 3.3), constrained_layout=True)
@@ -847,7 +855,7 @@ def _figures(folder, exp, grid, eph, tr, ob, x_true, x_hat_r, x_std_r, runs, res
     # Sub-observer points of the first run's observations over the truth.
     fig, ax = plt.subplots(figsize=(7.5, 3.6), constrained_layout=True)
     plots.map_panel(ax, grid, x_true[main], f"sub-observer points of {labels[0]} "
-                    f"({len(rows)} observations)", vmin=0, vmax=vmax, label="albedo")
+                    f"({len(rows)} observations)", vmin=vmin, vmax=vmax, label="albedo")
     lon_o = (tr["sub_observer_lon_deg"][:][rows] + 180.0) % 360.0 - 180.0
     ax.plot(lon_o, tr["sub_observer_lat_deg"][:][rows], ".", ms=3, color="tab:red")
     plots._save(fig, folder / "sub_observer_points.png")
@@ -879,11 +887,11 @@ def _band_figures(folder, grid, bands, x_true, x_hat, res):
         for ax in axes.ravel()[len(bands):]:
             ax.axis("off")
         for b, (ax, band) in enumerate(zip(axes.ravel(), bands, strict=False)):
-            vmax = float(np.percentile(x_true[b], 99.5)) or 1.0
+            vmin, vmax = _grey_range(x_true[b])
             m = res["bands"][band]
             title = band if what == "truth" else (f"{band}: r {m['pearson_r']:.2f}, profile r "
                                                   f"{m['lon_profile_r']:.2f}")
-            plots.map_panel(ax, grid, x[b], title, vmin=0, vmax=vmax, label="albedo")
+            plots.map_panel(ax, grid, x[b], title, vmin=vmin, vmax=vmax, label="albedo")
         plots._save(fig, folder / f"bands_{what}.png")
     if {"730nm", "V", "B"} <= set(bands):
         order = [bands.index(b) for b in ("730nm", "V", "B")]

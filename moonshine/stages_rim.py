@@ -388,14 +388,21 @@ def profiles_figure(path, ctx, n_show=5):
         p = a0.plot(depth_as[sel], y[sel], ".", ms=3, label=f"line {ln}")
         a0.plot(depth_as[sel], pred[sel], "-", lw=0.8, color=p[0].get_color())
         a1.plot(depth_as[sel], vis[sel], ".-", ms=3, lw=0.8, color=p[0].get_color())
-    a0.set_xscale("symlog", linthresh=max(depth_as[1] if len(depth_as) > 1 else 1.0, 1e-3))
-    a1.set_xscale("symlog", linthresh=max(depth_as[1] if len(depth_as) > 1 else 1.0, 1e-3))
+    lin = max(depth_as[1] if len(depth_as) > 1 else 1.0, 1e-3)
+    # Ticks at 0 and the decades past the linear part only: symlog's own put 0, 0.01 and
+    # 0.1 on top of each other.
+    ticks = [0.0] + [10.0**k for k in range(-2, 4) if lin < 10.0**k <= 1.01 * depth_as.max()]
+    for ax in (a0, a1):
+        ax.set_xscale("symlog", linthresh=lin)
+        ax.set_xticks(ticks, [f"{v:g}" for v in ticks])
+        ax.minorticks_off()
     a0.set_xlabel("distance inside the limb (arcsec)", fontsize=8)
     a1.set_xlabel("distance inside the limb (arcsec)", fontsize=8)
     a0.set_ylabel("radiance, first band (W m$^{-2}$ sr$^{-1}$)", fontsize=8)
     a1.set_ylabel("Earth's disk fraction above the horizon", fontsize=8)
-    a0.set_title(f"observed (dots, sigma {sigma:.2g}) and predicted A x_hat (lines)",
-                 fontsize=9)
+    level = ob.attrs["psnr_db"][0]
+    a0.set_title(f"observed (dots; {level:g} dB, draw 0: sigma {sigma:.2g} W m$^{{-2}}$ "
+                 "sr$^{-1}$) and predicted A x_hat (lines)", fontsize=9)
     a1.set_title("earthrise: visible fraction along the lines", fontsize=9)
     a0.legend(fontsize=7)
     fig.savefig(path, dpi=plots.DPI)
