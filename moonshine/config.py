@@ -987,9 +987,10 @@ def _unread_settings(exp):
     return None
 
 
-#: How pydantic names a union's branch in a location: by the model (``Observer``), its
-#: validator (``function-after[_one_kind(), Observer]``) or ``list[...]``; not a key.
-_MODEL_NAMES = frozenset(c.__name__ for c in Strict.__subclasses__())
+#: The sections' models by name.  Pydantic names a union's branch in a location by the
+#: model (``Observer``), its validator (``function-after[_one_kind(), Observer]``) or
+#: ``list[...]``; not a key.
+_MODELS = {c.__name__: c for c in Strict.__subclasses__()}
 
 
 def _loc(err):
@@ -998,7 +999,7 @@ def _loc(err):
     for i, p in enumerate(err["loc"]):
         if isinstance(p, int):
             out += f"[{p}]"
-        elif i == 0 or not (p.startswith(("function-", "list[")) or p in _MODEL_NAMES):
+        elif i == 0 or not (p.startswith(("function-", "list[")) or p in _MODELS):
             out += f".{p}" if out else p  # a tag never comes first: that is the user's key
     return out
 
@@ -1016,12 +1017,11 @@ def _models_in(annotation):
 
 def _section_keys(loc):
     """The keys of the section at ``loc`` (a pydantic location), or None if unresolved."""
-    by_name = {c.__name__: c for c in Strict.__subclasses__()}
     model = Experiment
     for p in loc:
         if isinstance(p, int):
             continue
-        tagged = [by_name[n] for n in re.findall(r"\w+", p) if n in by_name]
+        tagged = [_MODELS[n] for n in re.findall(r"\w+", p) if n in _MODELS]
         if tagged:  # a union branch's tag, e.g. function-after[_one_kind(), Observer]
             model = tagged[-1]
         elif model is not None and p in model.model_fields:

@@ -123,6 +123,7 @@ def rgb_figure(path, grid, x_true, x_hat, metrics, note=""):
     fig, axes = plt.subplots(1, 2, figsize=(14, 3.8), constrained_layout=True)
     for ax, x, title in ((axes[0], x_true, "truth (RGB)"),
                          (axes[1], x_hat, f"reconstruction (RGB): {_metric_text(metrics)}")):
+        title += clipped_note(x / scale, 0.0, 1.0).replace("values", "relative values")
         img = np.clip(np.moveaxis(_image(grid, x), 0, -1) / scale, 0, 1)
         ax.imshow(img, extent=grid.extent_deg, origin="upper", aspect="auto",
                   interpolation="nearest")

@@ -847,7 +847,7 @@ def write_fits(path, grid, x, band_names, what):
     return path
 
 
-@stage("report", "11", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
+@stage("report", "12", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
                                  "reconstruct"), sections=("output",))
 def report_stage(ctx, out):
     import time

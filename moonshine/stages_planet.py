@@ -613,7 +613,7 @@ def _tables(folder, runs):
     (folder / "runs.md").write_text("\n".join(md) + "\n")
 
 
-@stage("report", "9", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
+@stage("report", "10", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
                                  "reconstruct"), sections=("output",), kinds=KIND)
 def planet_report_stage(ctx, out):
     import time
@@ -902,5 +902,6 @@ def _band_figures(folder, grid, bands, x_true, x_hat, res):
             ax.imshow(img, extent=grid.extent_deg, origin="upper", aspect="auto",
                       interpolation="nearest")
             plots.degree_axes(ax, f"{title}: false colour (730 nm, V, B) as (R, G, B), one "
-                              "common scale")
+                              "common scale" + plots.clipped_note(x[order] / scale, 0.0, 1.0)
+                              .replace("values", "relative values"))
         plots._save(fig, folder / "false_colour.png")
