@@ -12,6 +12,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from .metrics import COVERAGE_RULE  # noqa: E402
+
 DPI = 130
 
 
@@ -100,7 +102,7 @@ def maps_figure(path, grid, x_true, x_hat, x_std, coverage, metrics, band="gray"
               label="relative contribution")
     if scored is not None:
         map_panel(axes[1, 2], grid, x_hat, f"reconstruction over the {int(scored.sum())} "
-                  "pixels scored (coverage above 1e-3 of its maximum)", vmin=vmin, vmax=vmax,
+                  f"pixels scored ({COVERAGE_RULE})", vmin=vmin, vmax=vmax,
                   mask=scored, label="albedo")
     else:
         axes[1, 2].axis("off")

@@ -741,7 +741,7 @@ def write_figures(fig_dir, exp, grid, tr, eph, ob, x_true, x_hat, x_std, met, sc
                          f"posterior std ({band})", cmap="viridis", vmin=0, label="albedo")
     plots.single_map(fig_dir / "coverage.png", grid, coverage / max(coverage.max(), 1e-300),
                      f"coverage: {int(np.sum(coverage > 0))} of {grid.n_pix} pixels seen, "
-                     f"{int(scored.sum())} scored (above 1e-3 of the maximum); tan: never seen",
+                     f"{int(scored.sum())} scored ({COVERAGE_RULE}); tan: never seen",
                      cmap="inferno", vmin=0, vmax=1, mask=coverage > 0, label="relative")
     if set(bands) >= {"r", "g", "b"}:
         order = [bands.index(c) for c in "rgb"]
@@ -847,7 +847,7 @@ def write_fits(path, grid, x, band_names, what):
     return path
 
 
-@stage("report", "12", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
+@stage("report", "13", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
                                  "reconstruct"), sections=("output",))
 def report_stage(ctx, out):
     import time

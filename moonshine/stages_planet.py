@@ -613,7 +613,7 @@ def _tables(folder, runs):
     (folder / "runs.md").write_text("\n".join(md) + "\n")
 
 
-@stage("report", "10", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
+@stage("report", "11", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
                                  "reconstruct"), sections=("output",), kinds=KIND)
 def planet_report_stage(ctx, out):
     import time
