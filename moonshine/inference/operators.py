@@ -76,7 +76,6 @@ import numba
 import numpy as np
 import scipy.linalg as sl
 import scipy.sparse as sp
-import scipy.sparse.linalg as spl
 
 from ..executor import LocalExecutor, default_task_rows
 from .gaussian import (
@@ -90,6 +89,7 @@ from .gaussian import (
 from .marginal import bin_factor
 from .priors import DEFAULT_EXPONENT, gaussian_precision, irls_weights
 from .sparse import DEFAULT_EPS_REL, DEFAULT_SEARCH_ITER, SparseMAP, _BandIRLS, band_maps
+from .unseen import symmetric_factor
 
 #: Memory budget of the normal-equation path, bytes (one n_pix x n_pix float64 matrix).
 DEFAULT_MEMORY_BUDGET = 4e9
@@ -599,8 +599,7 @@ class NystromPrior:
     def __init__(self, S, U, lam):
         keep = lam > 1e-14 * max(float(lam.max()), 1e-300) if len(lam) else lam > 0
         U, lam = U[:, keep], lam[keep]
-        self.lu = spl.splu(sp.csc_matrix(S), permc_spec="MMD_AT_PLUS_A",
-                           diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        self.lu = symmetric_factor(S)
         self.U = U
         self.SU = self.lu.solve(np.asfortranarray(U)) if U.shape[1] else U
         K = np.diag(1.0 / lam) + U.T @ self.SU
@@ -629,8 +628,7 @@ def sparse_inverse_diagonal(lu):
     (Rue & Martino 2007, J. Stat. Plan. Inference 137, 3177): with ``S = L D L^T``,
     ``Z = S^-1`` on the filled pattern of ``L`` obeys, column by column from the last,
     ``Z_ji = -sum_k L_ki Z_kj`` and ``Z_ii = 1/D_i - sum_k L_ki Z_ki`` over the
-    below-diagonal rows ``k`` of column ``i``.  ``lu``: ``splu(S, diag_pivot_thresh=0,
-    options={'SymmetricMode': True})``.
+    below-diagonal rows ``k`` of column ``i``.  ``lu``: :func:`.unseen.symmetric_factor`.
     """
     if not np.array_equal(lu.perm_r, lu.perm_c):
         raise ValueError("the factor pivoted: factor with diag_pivot_thresh=0, SymmetricMode")

@@ -26,6 +26,14 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spl
 
 
+def symmetric_factor(S):
+    """SuperLU factor of a sparse SPD ``S`` with a symmetric ordering and no pivoting,
+    ``S = L D L^T``: the factor Takahashi's selected inversion needs
+    (:func:`.operators.sparse_inverse_diagonal`)."""
+    return spl.splu(sp.csc_matrix(S), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                    options={"SymmetricMode": True})
+
+
 def unseen_pixels(AtA):
     """Indices of the pixels with a zero column of ``A`` (``diag(A^T A) = 0``)."""
     return np.flatnonzero(np.asarray(AtA.diagonal()) <= 0.0)
@@ -53,10 +61,7 @@ class Elimination:
         Pus = P[self.u][:, self.s].tocsc()
         self.b = np.flatnonzero(np.diff(Pus.indptr))
         Pub = Pus[:, self.b]
-        # Symmetric ordering without pivoting: the factor is also what Takahashi's
-        # selected inversion needs for diag(P_uu^-1) (operators.sparse_inverse_diagonal).
-        self.lu = spl.splu(P[self.u][:, self.u].tocsc(), permc_spec="MMD_AT_PLUS_A",
-                           diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        self.lu = symmetric_factor(P[self.u][:, self.u])  # diag(P_uu^-1) needs its kind
         self.Z = self.lu.solve(Pub.toarray())
         S = P[self.s][:, self.s].toarray()
         S[np.ix_(self.b, self.b)] -= Pub.T @ self.Z
