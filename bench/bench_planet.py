@@ -4,6 +4,11 @@ Compares ``planet_matrix`` (exact moments + polygon integral of cut pixels, numb
 plain numpy pixel-centre sampling, on the grid itself and refined until it meets the
 issue's accuracy (max error 1.5e-4 of the full-phase flux against Lambert's phase law).
 
+Then one band's solve from n of those times at 60 dB, as the planet reconstruct stage
+does it (the Gaussian posterior with its evidence-chosen strength, then 30 sparse-prior
+IRLS steps): in observation space (moonshine.inference.lowrank, the rows kept), against
+the same solve with the rows dropped (the dense pixel-space path); the maps are compared.
+
     .venv/bin/python bench/bench_planet.py [--times 10000] [--repeat 3]
 """
 
@@ -19,6 +24,7 @@ from common import max_rss_mb  # also puts the repository on sys.path
 from moonshine.brdf import get_brdf
 from moonshine.constants import AU_KM
 from moonshine.grids import LatLonGrid
+from moonshine.inference import accumulate, gaussian_posterior, gaussian_precision, sparse_map
 from moonshine.transport.planet import planet_matrix
 from tests.geometry import random_geometry
 
@@ -59,6 +65,33 @@ def timed(fn, repeat):
         peak = max(peak, tracemalloc.get_traced_memory()[1] / 2**20)
         tracemalloc.stop()
     return min(walls), float(np.median(walls)), float(np.median(cpus)), peak, result
+
+
+def bench_solve(A, grid, sizes=(10, 100, 300, 1000)):
+    """Few-observation solves, observation space vs pixel space (module docstring)."""
+    from dataclasses import replace
+
+    rng = np.random.default_rng(0)
+    x = 0.2 + 0.05 * grid.normals[:, 2] + 0.03 * rng.random(grid.n_pix)
+    D, w = grid.differences()
+    Q = gaussian_precision(D, w)
+    print(f"\n{'solve (Gaussian + 30 IRLS steps)':34s} {'rows kept':>9s} {'dense':>7s} "
+          f"{'ratio':>6s} {'max diff':>8s}")
+    for n in sizes:
+        B = A[rng.choice(len(A), n, replace=False)]
+        y = B @ x
+        sigma = y.max() / 1e3
+        z = (y + sigma * rng.normal(size=n)) / sigma
+        ne = replace(accumulate([(slice(None), B / sigma)], z, 1.0), B=B / sigma, z=z[:, None])
+        maps, walls = [], []
+        for kept in (ne, replace(ne, B=None, z=None)):
+            t0 = time.perf_counter()
+            g = gaussian_posterior(kept, Q, "auto")
+            maps.append(sparse_map(kept, D, w, "auto", gaussian=g, auto_rule="variance",
+                                   tol=-1, max_iter=30).x[0])
+            walls.append(time.perf_counter() - t0)
+        print(f"{f'n = {n}':34s} {walls[0]:8.2f}s {walls[1]:6.2f}s {walls[1] / walls[0]:5.1f}x "
+              f"{np.max(np.abs(maps[0] - maps[1])) / np.max(np.abs(maps[1])):8.1e}")
 
 
 def main():
@@ -108,6 +141,7 @@ def main():
     print(f"refinement for plain sampling to match the exact path's {exact[-1]:.1e}: "
           f"about x{np.sqrt(plain[-1] / exact[-1]):.0f} per axis "
           f"({plain[-1] / exact[-1]:.0f}x the samples; not run)")
+    bench_solve(planet_matrix(s, o, AU_KM, 1.0, grid, 1.0, lam, solar_flux=1.0), grid)
 
 
 if __name__ == "__main__":

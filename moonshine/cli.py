@@ -271,6 +271,13 @@ class _Group(click.Group):
         except KeyboardInterrupt:
             click.echo("interrupted", err=True)
             sys.exit(130)
+        except Exception:
+            # An interrupt during an import can surface as another error (pydantic's
+            # SchemaError, "ImportError: initialization failed"): it is still the interrupt.
+            if _STOP.is_set():
+                click.echo("interrupted", err=True)
+                sys.exit(130)
+            raise
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})

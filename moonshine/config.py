@@ -819,6 +819,7 @@ class Experiment(Strict):
     sculpture: Sculpture | None = None
     plan: Plan | None = None
     _base_dir: Path = PrivateAttr(default=Path("."))
+    _path: Path | None = PrivateAttr(default=None)  # the file it was read from
 
     @field_validator("name")
     @classmethod
@@ -1140,7 +1141,7 @@ def load(path):
         exp = Experiment.model_validate(data)
     except ValidationError as e:
         raise ConfigError(*format_error(e, path)) from None
-    exp._base_dir = path.parent
+    exp._base_dir, exp._path = path.parent, path
     if exp.time is not None and exp.time.times_file is not None:
         _input_file(path, "time.times_file", exp.time.times_file)
         try:

@@ -183,6 +183,10 @@ def _number(text):
 #: equations lose the prior to rounding.
 MIN_RELATIVE_UNCERTAINTY = 1e-6
 
+#: Apparent magnitudes a row may state: reflected sunlight is fainter than the Sun at
+#: 1 AU (V -26.76), and nothing fainter than 40 is measured (deep fields reach about 31).
+MAGNITUDE_RANGE = (-27.0, 40.0)
+
 
 def _check_row(rec, bands):
     """``(values, None)`` for a usable row or ``(None, reason)`` for a bad one."""
@@ -213,6 +217,13 @@ def _check_row(rec, bands):
         return None, "give magnitude or flux, not both"
     if flux is not None and flux < 0:
         return None, f"negative flux {flux:g}"
+    if mag is not None and band not in SOLAR_MAGNITUDES:
+        return None, (f"band {band} has no solar magnitude to convert a magnitude (give its "
+                      f"flux, or use one of {', '.join(SOLAR_MAGNITUDES)})")
+    if mag is not None and not MAGNITUDE_RANGE[0] <= mag <= MAGNITUDE_RANGE[1]:
+        return None, (f"magnitude {mag:g} is outside {MAGNITUDE_RANGE[0]:g} to "
+                      f"{MAGNITUDE_RANGE[1]:g} (brighter than the Sun, or fainter than "
+                      "anything measured)")
     if unc is not None and unc <= 0:
         return None, f"uncertainty {unc:g} must be > 0"
     has_value = mag is not None or flux is not None
@@ -263,7 +274,13 @@ def read_photometry(path, bands, strict=False, span=None):
     for number, raw in enumerate(text.splitlines(), 1):
         if not raw.strip() or raw.lstrip().startswith("#"):
             continue
-        fields = next(csv.reader([raw]))
+        try:
+            fields = next(csv.reader([raw]))
+        except csv.Error as e:  # e.g. a field beyond the csv module's 128 KiB limit
+            if header is None:
+                raise PhotometryError(f"{path}:{number}: unreadable header: {e}") from None
+            problems.append((number, f"unreadable CSV: {e}"))
+            continue
         if header is None:
             header = [h.strip().lower() for h in fields]
             need = {"utc", "observatory", "band", "uncertainty"}

@@ -215,7 +215,8 @@ def run(exp, cache_dir, until=None, force=False, progress=None, summary=None, ex
     if set(RESULT_STAGES) & set(names):
         from .stages import check_replaceable
 
-        check_replaceable(results_dir(exp), exp.name, cache_dir)  # before the work, not after
+        check_replaceable(results_dir(exp), exp.name, cache_dir,  # before the work
+                          exp._path)
     check_inputs(exp)
     rows = [r for r in plan(exp, cache) if r["name"] in names]
     keys = {r["name"]: r["key"] for r in rows}

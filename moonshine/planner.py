@@ -270,7 +270,7 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
     import h5py
 
     from . import stages as S
-    from .config import Plan
+    from .config import Plan, time_offsets
     from .identifiability import summary
     from .inference.priors import gaussian_precision
     from .pipeline import CHAINS, plan_dir, run, silent
@@ -282,12 +282,17 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
                          f"{', '.join(CHAINS[exp.kind])}): it chooses observing times; use "
                          "moonshine run")
     cfg = exp.plan or Plan()
-    S.check_replaceable(plan_dir(exp), exp.name, cache_dir)  # before the work, not after
+    S.check_replaceable(plan_dir(exp), exp.name, cache_dir,  # before the work
+                        exp._path)
     budget = budget if budget is not None else cfg.budget
     if budget is None:
         raise ValueError("give --budget K (or plan: {budget: K} in the config)")
     if budget < 1:
         raise ValueError(f"--budget must be a positive number of times or nights, got {budget}")
+    n_times = len(time_offsets(exp)[1])  # before any work: the candidates are fewer still
+    if budget > n_times:
+        raise ValueError(f"--budget {budget} exceeds the {n_times} times of the config's "
+                         "time span, before the observability limits remove any")
     nights = cfg.nights if nights is None else nights
     bar_factory = progress or silent
     t0 = time.perf_counter()

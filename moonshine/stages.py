@@ -275,7 +275,8 @@ def _split(ne, k, n_bands):
     from dataclasses import replace
 
     sl = slice(k * n_bands, (k + 1) * n_bands)
-    return replace(ne, Aty=ne.Aty[:, sl], yty=ne.yty[sl], sigma=ne.sigma[sl])
+    return replace(ne, Aty=ne.Aty[:, sl], yty=ne.yty[sl], sigma=ne.sigma[sl],
+                   z=None if ne.z is None else ne.z[:, sl])
 
 
 def solve_steps(rec, n_bands):
@@ -982,11 +983,19 @@ RESULT_ENTRIES = frozenset({
 FIGURE_EXTRAS = frozenset({"sculpture_table.md"})
 
 
-def check_replaceable(folder, experiment, cache_dir=None):
+def check_replaceable(folder, experiment, cache_dir=None, config=None):
     """Refuse to replace ``folder`` unless it is absent, empty or a results folder (its
     ``metrics.json`` and nothing but :data:`RESULT_ENTRIES`, PNGs in ``figures``) of the
     same ``experiment`` name, outside ``cache_dir``: publishing swaps the whole folder,
-    and must never delete a user's files, another experiment's result or the cache."""
+    and must never delete a user's files, another experiment's result or the cache.
+    ``config``: the experiment file, named first in the refusal."""
+    try:
+        _check_replaceable(folder, experiment, cache_dir)
+    except ValueError as e:
+        raise ValueError(f"{config}: {e}" if config is not None else str(e)) from None
+
+
+def _check_replaceable(folder, experiment, cache_dir):
     import os
     from pathlib import Path
 

@@ -442,11 +442,17 @@ def band_normal_equations(A, rows, y, sigma):
     """Normal equations of one band over its rows, whitened by each row's ``sigma``.
 
     ``A``: (rows, pixels) array or HDF5 dataset; ``rows`` sorted indices of A; ``y``,
-    ``sigma``: (len(rows),).  The result has ``sigma = 1`` (the rows are whitened).
+    ``sigma``: (len(rows),).  The result has ``sigma = 1`` (the rows are whitened) and
+    keeps the whitened rows when there are fewer than pixels (:mod:`.inference.lowrank`).
     """
+    from dataclasses import replace
+
     from .inference.gaussian import accumulate
 
     z = (y / sigma)[None, :]
+    if len(rows) < A.shape[1]:  # at most one n_pix x n_pix block in memory
+        B = np.asarray(A[rows], float) / sigma[:, None]
+        return replace(accumulate([(slice(None), B)], z, np.ones(1)), B=B, z=z.T)
 
     def chunks():
         for lo in range(0, len(rows), 4096):
@@ -467,7 +473,7 @@ def write_runs(out, x_hat, x_std, n_used, runs, diags):
     out.attrs["diagnostics"] = json.dumps(S._json_safe(diags))
 
 
-@stage("reconstruct", "3", upstream=("transfer", "observe"),
+@stage("reconstruct", "4", upstream=("transfer", "observe"),
        sections=("reconstruction", "grid"), kinds=KIND)
 def planet_reconstruct_stage(ctx, out):
     exp = ctx.exp

@@ -31,6 +31,8 @@ def read_metrics(results_dir):
         m = json.loads(text)
     except ValueError as e:
         raise TableError(f"{path}: not valid JSON ({e})") from None
+    except RecursionError:
+        raise TableError(f"{path}: nested too deeply to be metrics") from None
     if not isinstance(m, dict):
         kind = {list: "an array", str: "a string", bool: "a boolean", int: "a number",
                 float: "a number", type(None): "null"}.get(type(m), type(m).__name__)

@@ -108,6 +108,7 @@ def test_given_until_is_named(tmp_path):
     ('{"uniform_fit": {"psnr_db": [1]}}', False, "uniform_fit.psnr_db is [1]"),
     ('{"runs": [{"psnr_db": 1, "pearson_r": "0.5"}]}', True, 'pearson_r is "0.5"'),
     ('{"runs": [{"psnr_db": 1, "variant": 2}]}', True, "variant is 2, must be a string"),
+    ("[" * 100_000 + "]" * 100_000, False, "nested too deeply"),
 ])
 def test_table_refuses_what_is_not_metrics(text, runs, needle, tmp_path):
     d = tmp_path / "exp"
@@ -221,6 +222,35 @@ def test_an_interrupt_swallowed_by_a_callback_still_stops_the_run(tmp_path):
     assert not list((tmp_path / "cache").rglob("*.h5"))
 
 
+_INTERRUPTED_IMPORT = """
+import os, signal, sys
+from moonshine import cli, config
+
+
+def load(path):
+    try:
+        os.kill(os.getpid(), signal.SIGINT)
+        signal.pause()
+    except KeyboardInterrupt as e:  # as a C extension's import turns it into its own error
+        raise ImportError("initialization failed") from e
+
+
+config.load = load
+cli.main(sys.argv[1:])
+"""
+
+
+def test_an_interrupt_turned_into_another_error_still_exits_130(tmp_path):
+    """Ctrl-C while pydantic or scipy is imported surfaces as their own error."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-c", _INTERRUPTED_IMPORT, "run", str(CI),
+                        "--cache-dir", str(tmp_path / "cache")], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=120)
+    assert (r.returncode, r.stderr) == (130, "interrupted\n")
+
+
 def test_dask_local_workers_leave_ctrl_c_to_their_parent():
     """A spawned worker imports the command's module first, with WORKER_ENV set."""
     import subprocess
@@ -249,8 +279,9 @@ def test_another_experiments_results_folder_is_refused_before_any_work(tmp_path)
     (tmp_path / "shared").mkdir()
     (tmp_path / "shared" / "metrics.json").write_text('{"experiment": "earth-year"}')
     r = run_cli("run", path, "--cache-dir", tmp_path / "c", cwd=tmp_path)
-    assert ("output.dir: shared holds the result of experiment 'earth-year', not 'ci-small'"
-            in _one_line_error(r))
+    assert _one_line_error(r).startswith(
+        f"error: {path}: output.dir: shared holds the result of experiment 'earth-year', "
+        "not 'ci-small'")
     assert not list((tmp_path / "c").rglob("*.h5"))
     assert not (tmp_path / "results").exists()
 

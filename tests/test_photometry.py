@@ -91,6 +91,30 @@ def test_bad_rows_are_reported_with_their_line_numbers(tmp_path):
     assert phot.messages(1) == [f"{path}:8: {got[8]}"]
 
 
+def test_rows_the_conversion_cannot_hold_are_bad_rows(tmp_path):
+    """The pipeline's bands include gray and RGB, which have no solar magnitude; absurd
+    magnitudes would overflow or vanish as fluxes; an overlong field breaks the csv
+    module.  Each is a bad row with its line (the header's is a refusal)."""
+    from moonshine.scene import band_names
+
+    rows = ["1963-02-04T21:30:00Z,le-houga,gray,1.0,,0.01",
+            "1963-02-04T21:30:00Z,le-houga,R,1.0,,0.01",
+            "1963-02-04T21:30:00Z,le-houga,V,-1000,,0.01",
+            "1963-02-04T21:30:00Z,le-houga,B,1e308,,0.01",
+            "1963-02-04T21:30:00Z,le-houga,U,-1.3,," + "9" * 200_000,
+            "1963-02-04T21:30:00Z,le-houga,gray,,1e-10,1e-12"]  # a flux in gray is fine
+    path = write(tmp_path, ["utc,observatory,band,magnitude,flux,uncertainty", *rows])
+    with np.errstate(all="raise"):
+        phot = P.read_photometry(path, band_names("mars"))
+    got = dict(phot.problems)
+    assert sorted(got) == [2, 3, 4, 5, 6] and list(phot.line) == [7]
+    assert "band gray has no solar magnitude" in got[2] and "band r has no" in got[3]
+    assert "magnitude -1000 is outside -27 to 40" in got[4] and "1e+308 is outside" in got[5]
+    assert "unreadable CSV: field larger than field limit" in got[6]
+    with pytest.raises(P.PhotometryError, match=r"phot.csv:1: unreadable header"):
+        P.read_photometry(write(tmp_path, ["utc,band," + "x" * 200_000]), MARS_BANDS)
+
+
 def test_strict_refuses_the_file_naming_the_lines(tmp_path):
     path, expected = bad_file(tmp_path)
     with pytest.raises(P.PhotometryError, match=f"{len(expected)} bad row") as info:

@@ -384,7 +384,9 @@ def test_realizations_report_the_mean_and_spread_of_repeats(tmp_path):
         assert r3["psnr_db"] == pytest.approx(values.mean(), abs=1e-12)
         assert r3["spread"]["psnr_db"]["std"] == pytest.approx(values.std(ddof=1), abs=1e-12)
         assert r3["spread"]["psnr_db"]["sem"] == pytest.approx(values.std(ddof=1) / np.sqrt(3))
-        assert per[0]["psnr_db"] == pytest.approx(r1["psnr_db"], abs=1e-12)
+        # The same data to the last bit or two (the clean signal's product sums other
+        # groupings of rows), hence no more than rounding apart.
+        assert per[0]["psnr_db"] == pytest.approx(r1["psnr_db"], rel=1e-10)
         assert len(set(np.round(values, 9))) == 3  # the repeats differ
     assert m3["psnr_db"] == m3["runs"][0]["psnr_db"]
     # The uniform times are the same in every repeat: their values pool three times over.

@@ -168,3 +168,8 @@ def test_plan_command_writes_schedule_and_comparison(tmp_path):
     bad = run_cli("plan", path, "--cache-dir", cache, "--budget", "100000")
     assert bad.returncode == 2
     assert bad.stderr.startswith("error: ") and len(bad.stderr.strip().splitlines()) == 1
+    # More than the config's 192 times is refused before any stage runs.
+    fresh = tmp_path / "fresh-cache"
+    bad = run_cli("plan", path, "--cache-dir", fresh, "--budget", "193")
+    assert bad.returncode == 2 and "exceeds the 192 times" in bad.stderr
+    assert not any(p.is_file() for p in fresh.rglob("*"))

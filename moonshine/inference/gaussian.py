@@ -43,6 +43,7 @@ import scipy.sparse as sp
 from scipy.linalg import blas, lapack
 from scipy.optimize import minimize_scalar
 
+from . import lowrank
 from .unseen import Elimination, unseen_pixels
 
 DEFAULT_RIDGE = 1e-6
@@ -55,7 +56,9 @@ class NormalEquations:
 
     ``sigma`` (n_bands,) is the per-band noise scale (``C_b = sigma_b**2 C0``);
     ``logdet_C0`` is ``log det C0`` (0 for white noise), needed only for the
-    absolute value of the evidence.
+    absolute value of the evidence.  ``B`` (n_obs, n_pix) and ``z`` (n_obs, n_bands),
+    the whitened rows ``C0^-1/2 A`` and data, are kept when there are fewer
+    observations than pixels, for the observation-space solvers of :mod:`.lowrank`.
     """
 
     AtA: np.ndarray
@@ -64,6 +67,8 @@ class NormalEquations:
     n_obs: int
     sigma: np.ndarray
     logdet_C0: float = 0.0
+    B: np.ndarray | None = None
+    z: np.ndarray | None = None
 
     @property
     def n_pix(self):
@@ -89,7 +94,8 @@ class NormalEquations:
         )
 
     def __add__(self, other):
-        """Sum of the statistics of disjoint sets of rows (a reduction across tasks)."""
+        """Sum of the statistics of disjoint sets of rows (a reduction across tasks;
+        the rows themselves are not kept)."""
         if not np.allclose(self.sigma, other.sigma):
             raise ValueError("cannot add normal equations with different sigma")
         return NormalEquations(
@@ -192,7 +198,8 @@ class EvidenceSpectrum:
 
     Solved on the seen pixels with the unseen ones eliminated (:mod:`.unseen`): the
     eigenvalues are those of the full problem less its ``n_unseen`` zeros, whose ``c``
-    vanish, so every sum of the log evidence is unchanged.
+    vanish, so every sum of the log evidence is unchanged.  With few observations
+    (:mod:`.lowrank`) only the ``n_obs`` non-zero ones are kept, for the same reason.
     """
 
     s: np.ndarray
@@ -204,6 +211,8 @@ class EvidenceSpectrum:
         """``Qp`` (dense or sparse) is ``Q'``; ``elimination`` its
         :class:`.unseen.Elimination` if already made."""
         el = elimination or Elimination(Qp, unseen_pixels(ne.AtA))
+        if lowrank.applies(ne, len(el.s), lowrank.EVIDENCE_RATIO):
+            return cls(*lowrank.evidence_spectrum(ne.B[:, el.s], el.S, ne.Aty[el.s]), ne)
         s, V = sl.eigh(el.seen(ne.AtA), el.S, check_finite=False)
         return cls(np.clip(s, 0.0, None), V.T @ ne.Aty[el.s], ne)
 

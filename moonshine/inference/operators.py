@@ -488,7 +488,7 @@ def streamed_normal_equations(executor, A, y, sigma=None, *, bins=None, eta=None
         logdet += ld
         factors.append(fs if bins is not None else None)
     op = GramOperator(executor, src, groups, factors, diag, block)
-    return StreamedNormalEquations(op, Wz, zz, n_rows, sigma, logdet, colsum)
+    return StreamedNormalEquations(op, Wz, zz, n_rows, sigma, logdet, coverage=colsum)
 
 
 # --- conjugate gradients -------------------------------------------------------------------

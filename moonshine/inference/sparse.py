@@ -16,8 +16,9 @@ minimizes the quadratic majorizer of :mod:`.priors` at the current iterate::
 so ``J_b`` never increases (Hunter & Lange 2004).  Only the prior term changes
 between iterations: ``AtA`` is reused and each step is one Cholesky of the seen
 pixels' block, the unseen ones (zero columns of ``A``) eliminated exactly
-(:mod:`.unseen`).  The weights depend on the band's own map, so bands are solved one
-after the other (the objective separates over bands).
+(:mod:`.unseen`), or with few observations one of ``n_obs`` size (:mod:`.lowrank`).
+The weights depend on the band's own map, so bands are solved one after the other
+(the objective separates over bands).
 
 ``eps`` default: ``1e-3`` times the peak-to-peak range of the band's warm start
 (differences much smaller than that are treated as quadratic).
@@ -42,6 +43,7 @@ import scipy.sparse as sp
 from scipy.optimize import brentq
 from scipy.special import gammaln
 
+from . import lowrank
 from .gaussian import (
     DEFAULT_RIDGE,
     GaussianPosterior,
@@ -141,7 +143,10 @@ class _BandIRLS:
         self.chi2_ref = float(ne.yty[b] - 2.0 * self.x_ref @ ne.Aty[:, b]
                               + self.x_ref @ self.Hx_ref)
         self.g_ref = ne.Aty[:, b] - self.Hx_ref
-        self._seen = None  # (unseen pixels, AtA_ss, Aty_s): made by the first step
+        self._unseen = unseen_pixels(ne.AtA)
+        self._lowrank = lowrank.applies(ne, len(x_ref) - len(self._unseen),
+                                        lowrank.STEP_RATIO)
+        self._seen = None  # (AtA_ss, Aty_s): made by the first dense step
 
     def chi2(self, x):
         d = x - self.x_ref
@@ -156,22 +161,22 @@ class _BandIRLS:
         return self.chi2(x) / self.ne.sigma[self.b] ** 2
 
     def step(self, x, beta):
-        """Minimizer of the quadratic majorizer at ``x``, solved on the seen pixels with
-        the unseen ones eliminated (:mod:`.unseen`)."""
+        """Minimizer of the quadratic majorizer at ``x``: in observation space when there
+        are few observations (:mod:`.lowrank`), else on the seen pixels with the unseen
+        ones eliminated (:mod:`.unseen`)."""
         c = irls_weights(self.D @ x, self.p, self.eps)
         n = len(x)
         P = 2.0 * beta * (gaussian_precision(self.D, self.w * c)
                           + self.r * sp.identity(n, format="csr"))
+        if self._lowrank:
+            return lowrank.posterior_mean(self.ne.B, P, self.ne.z[:, self.b])
+        el = Elimination(P, self._unseen)
         if self._seen is None:
-            u = unseen_pixels(self.ne.AtA)
-            el = Elimination(P, u)
-            self._seen = u, el.seen(self.ne.AtA), self.ne.Aty[el.s, self.b]
-        else:
-            el = Elimination(P, self._seen[0])
+            self._seen = el.seen(self.ne.AtA), self.ne.Aty[el.s, self.b]
         M = el.S
-        M += self._seen[1]
+        M += self._seen[0]
         L = sl.cholesky(M, lower=True, overwrite_a=True, check_finite=False)
-        return el.expand(sl.cho_solve((L, True), self._seen[2], check_finite=False))
+        return el.expand(sl.cho_solve((L, True), self._seen[1], check_finite=False))
 
     def run(self, x, beta, tol, max_iter, progress=None):
         """Iterate from ``x`` until the relative objective decrease is below ``tol``.

@@ -24,8 +24,9 @@ observer), where for Earth pixel ``j`` and lunar point ``p``:
 
 Every term is kept only where it is positive (pixel lit, facing the point, above the
 point's horizon), so ``A >= 0``.  ``A`` is a radiance per unit albedo, W m^-2 sr^-1.
-Positions are geocentric, GCRS axes, km, all at the same instant: the 1.3 s light-time
-between Earth and Moon (0.0005 deg of Earth rotation) is ignored.
+Positions are geocentric, GCRS axes, km, all at the same instant: the light-time of the
+path Earth -> Moon -> observer (2.6 s, 0.011 deg of Earth rotation, about 1 km at the
+equator against 500 km pixels) is ignored.
 
 Lunar points sit on a sphere (no topography, uniform Hapke parameters); their
 body-fixed frame is the Moon's (x toward the mean Earth direction, z north, east
