@@ -171,9 +171,17 @@ def _one_line_warnings():
     warnings.formatwarning = lambda msg, cat, *a, **k: f"warning: {msg}\n"
 
 
+def _say_interrupted(text="interrupted"):
+    """The interrupt's one line on stderr, once: a second signal may come before or after
+    the first one's line."""
+    if not _SAID.is_set():
+        _SAID.set()
+        click.echo(text, err=True)
+
+
 def _exit_interrupted(silence=False):
     """Exit 130 on Ctrl-C; ``silence``: drop the dask workers' shutdown chatter."""
-    click.echo("interrupted: completed stages are kept in the cache", err=True)
+    _say_interrupted("interrupted: completed stages are kept in the cache")
     if silence:
         _silence_stderr()
     sys.exit(130)
@@ -262,20 +270,20 @@ class _Group(click.Group):
             click.echo(f"error: {e.format_message()}", err=True)
             sys.exit(e.exit_code)
         except click.Abort:
-            click.echo("interrupted", err=True)
+            _say_interrupted()
             sys.exit(130)
 
     def invoke(self, ctx):
         try:
             return super().invoke(ctx)
         except KeyboardInterrupt:
-            click.echo("interrupted", err=True)
+            _say_interrupted()
             sys.exit(130)
         except Exception:
             # An interrupt during an import can surface as another error (pydantic's
             # SchemaError, "ImportError: initialization failed"): it is still the interrupt.
             if _STOP.is_set():
-                click.echo("interrupted", err=True)
+                _say_interrupted()
                 sys.exit(130)
             raise
 
@@ -285,6 +293,7 @@ class _Group(click.Group):
 def main():
     """moonshine: diffuse reflectance imaging with the Moon, planets and sculptures."""
     _STOP.clear()  # a library caller may invoke main more than once
+    _SAID.clear()
     if getattr(sys.unraisablehook, "func", None) is not _unraisable:
         sys.unraisablehook = functools.partial(_unraisable, default=sys.unraisablehook)
     # `timeout`, `kill` and batch schedulers stop with SIGTERM: unwind as for Ctrl-C, so
@@ -296,6 +305,8 @@ def main():
 
 #: Set by the first Ctrl-C or SIGTERM, for the checks that re-raise a swallowed one.
 _STOP = threading.Event()
+#: Set once the interrupt's line is written.
+_SAID = threading.Event()
 
 
 def _silence_stderr():
@@ -329,9 +340,15 @@ def _interrupted(signum, frame):
     """The first Ctrl-C or SIGTERM unwinds (cleaning up); a second one while that runs
     exits 130 at once (a temporary file left behind never looks complete)."""
     _STOP.set()
-    signal.signal(signal.SIGINT, lambda *_: os._exit(130))
-    signal.signal(signal.SIGTERM, lambda *_: os._exit(130))
+    signal.signal(signal.SIGINT, _interrupted_again)
+    signal.signal(signal.SIGTERM, _interrupted_again)
     raise KeyboardInterrupt
+
+
+def _interrupted_again(signum, frame):
+    """A second Ctrl-C or SIGTERM: the line (if the first did not get to it), exit 130."""
+    _say_interrupted()
+    os._exit(130)
 
 
 @main.command()

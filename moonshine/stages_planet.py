@@ -639,7 +639,9 @@ def planet_report_stage(ctx, out):
     runs = runs_of(tr, ob)
     rows_of = sampling_rows(tr)
     results, cover = [], []
+    bar = ctx.progress("report", len(runs) + 2, unit="steps")  # runs, resolution, figures
     for r, (s, k, desc) in enumerate(runs):
+        bar.update()
         y, sigma = run_data(ob, s, k, rows_of[s])
         has_data = np.isfinite(y).any(axis=0)
         rows = rows_of[s][has_data]
@@ -673,6 +675,7 @@ def planet_report_stage(ctx, out):
     # A blind exoplanet fit's resolution needs A at the fitted spin: its report adds it.
     ident = None if "spin_fits" in rc.attrs else identifiability(
         grid, ob, runs, rows_of, diags, bands, lambda r, rows: np.asarray(A[rows]))
+    bar.update()
     n_real = int(tr.attrs.get("realizations", 1))
     shown, combined = combine_realizations(runs, results, n_real)
     first = combined[0]
@@ -732,10 +735,12 @@ def planet_report_stage(ctx, out):
             f.attrs["bands"] = bands
         if exp.output.fits:
             S.write_fits_maps(tmp, grid, x_hat_r[0], x_std_r[0], x_true, bands)
+        bar.update()
         seconds["report"] = time.perf_counter() - t_start
         return metrics
 
     S.publish(ctx.results_dir, build, ctx.exp.name)
+    bar.close()
 
 
 def main_band(bands):

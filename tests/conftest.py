@@ -34,3 +34,22 @@ def run_cli(*args, cwd=None, env=None):
     full_env = dict(os.environ, **(env or {}))
     return subprocess.run([sys.executable, "-m", "moonshine.cli", *map(str, args)],
                           capture_output=True, text=True, cwd=cwd, env=full_env, timeout=600)
+
+
+def counting_bars():
+    """``(factory, bars)``: a progress-bar factory for ``pipeline.run`` whose bars count
+    their updates, and the list of the bars it has made."""
+    bars = []
+
+    class Bar:
+        def __init__(self, desc, total, **kw):
+            self.desc, self.total, self.n = desc, total, 0
+            bars.append(self)
+
+        def update(self, n=1):
+            self.n += n
+
+        def close(self):
+            pass
+
+    return Bar, bars

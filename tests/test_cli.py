@@ -251,6 +251,22 @@ def test_an_interrupt_turned_into_another_error_still_exits_130(tmp_path):
     assert (r.returncode, r.stderr) == (130, "interrupted\n")
 
 
+@pytest.mark.parametrize("said", [False, True])
+def test_a_second_interrupt_exits_130_with_one_line(said):
+    """Two signals 1 ms apart: the second exits at once, saying the line if the first
+    had not yet."""
+    import subprocess
+    import sys
+
+    probe = ("import signal; from moonshine import cli\n"
+             f"if {said}: cli._say_interrupted()\n"
+             "try:\n    cli._interrupted(signal.SIGINT, None)\n"
+             "except KeyboardInterrupt:\n"
+             "    signal.getsignal(signal.SIGTERM)(signal.SIGTERM, None)")
+    r = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True)
+    assert (r.returncode, r.stderr) == (130, "interrupted\n")
+
+
 def test_dask_local_workers_leave_ctrl_c_to_their_parent():
     """A spawned worker imports the command's module first, with WORKER_ENV set."""
     import subprocess

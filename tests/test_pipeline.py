@@ -12,7 +12,7 @@ import h5py
 import numpy as np
 import pytest
 
-from .conftest import ROOT, run_cli
+from .conftest import ROOT, counting_bars, run_cli
 
 BASELINE = ROOT / "data_small" / "baseline-metrics.json"
 CONFIG = ROOT / "configs" / "ci-small.yaml"
@@ -134,19 +134,7 @@ def test_every_progress_bar_ends_at_its_total(tmp_path, monkeypatch, sparse_auto
     from moonshine import config, pipeline
     from moonshine.inference.sparse import search_steps
 
-    bars = []
-
-    class Bar:
-        def __init__(self, desc, total, **kw):
-            self.desc, self.total, self.n = desc, total, 0
-            bars.append(self)
-
-        def update(self, n=1):
-            self.n += n
-
-        def close(self):
-            pass
-
+    Bar, bars = counting_bars()
     exp = yaml.safe_load(CONFIG.read_text())
     exp["reconstruction"]["sparse_auto"] = sparse_auto
     cfg = tmp_path / "ci-small.yaml"

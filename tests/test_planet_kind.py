@@ -16,7 +16,7 @@ from moonshine.grids import LatLonGrid
 from moonshine.pipeline import run
 from moonshine.stages_planet import longitude_profile, select_times
 
-from .conftest import run_cli
+from .conftest import counting_bars, run_cli
 from .test_ephemeris import _formula_angles_mars as formula_angles_mars
 
 
@@ -413,3 +413,14 @@ def test_realizations_need_a_simulation(tmp_path):
     cfg.pop("observations")
     with pytest.raises(ValueError, match="realizations > 1 is for kinds rim and planet"):
         Experiment.model_validate(cfg)
+
+
+def test_every_stage_bar_reaches_its_total(tmp_path):
+    """Each planet stage's progress bar (the report's too) counts exactly its total."""
+    Bar, bars = counting_bars()
+    path = make_config(tmp_path, target={"sampling": [{"kind": "uniform", "n": 6}]},
+                       noise={"psnr_db": 60, "seed": 1, "realizations": 2},
+                       reconstruction={"prior": "sparse", "max_iter": 5})
+    run(load(path), tmp_path / "cache", progress=Bar)
+    assert {b.desc for b in bars} >= {"ephemeris", "transfer", "reconstruct", "report"}
+    assert [(b.desc, b.n) for b in bars] == [(b.desc, b.total) for b in bars]

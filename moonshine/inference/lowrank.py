@@ -5,7 +5,8 @@ With whitened rows ``B = C0^-1/2 A`` (n_obs, n_pix) and data ``z = C0^-1/2 y``,
 ``n_pix`` factorization by ``n_obs``-sized ones:
 
 * the posterior mean under a sparse positive definite prior precision ``P`` (an IRLS
-  step), by the push-through identity (Rasmussen & Williams 2006, Eq. 2.25 and A.9)::
+  step), by the push-through identity (the matrix inversion lemma, Rasmussen & Williams
+  2006, Eq. A.9; the mean of their Sec. 2.2 in weight-space form)::
 
       (B^T B + P)^-1 B^T z = G (B G + I)^-1 z,   G = P^-1 B^T
 
@@ -18,7 +19,7 @@ With whitened rows ``B = C0^-1/2 A`` (n_obs, n_pix) and data ``z = C0^-1/2 y``,
   ``c = V^T Aty = W^T L^-1 Aty_s``; the other ``n_seen - n_obs`` are zero with ``c = 0``
   and add nothing to the log evidence.  The dense generalized solver returns them as
   rounding noise of order ``1e-16 s_max``, which at small strengths biases the log
-  evidence by up to ~0.6 nats for 10 Mars observations; the SVD of ``F`` (not an
+  evidence (0.6 nats for 10 Mars observations at strength 1e-6); the SVD of ``F`` (not an
   eigensolver on ``F F^T``, which squares its condition) keeps small ``s`` accurate.
 
 Cost rules (measured on the Mars 75 x 30 grid, about 2,170 seen pixels, one thread):
