@@ -1,9 +1,10 @@
 """File inputs fuzzed: photometry CSVs and truth maps never crash, errors name file and line.
 
-Mutations of ``data_small/photometry-example.csv`` (truncation, garbage bytes, NaN and
-negative values, shuffled fields, dropped columns) and of truth-map files (truncated or
-garbage PNG/HDF5, wrong shapes, NaN) either load or raise the loader's own one-line
-error (``PhotometryError`` / ``DataError``) naming the file; nothing else escapes.
+Mutations of ``data_small/photometry-example.csv`` (truncation, garbage bytes, NaN,
+negative, absurd and overlong values, bands without a solar magnitude, dropped columns)
+and of truth-map files (truncated or garbage PNG/HDF5, wrong shapes, NaN) either load or
+raise the loader's own one-line error (``PhotometryError`` / ``DataError``) naming the
+file; nothing else escapes.
 """
 
 import os
@@ -14,13 +15,15 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from moonshine.datasets import MARS_BANDS, DataError, file_map
+from moonshine.datasets import DataError, file_map
 from moonshine.grids import LatLonGrid
 from moonshine.photometry import PhotometryError, read_photometry
+from moonshine.scene import band_names
 
 from .conftest import ROOT
 
 EXAMPLE = (ROOT / "data_small" / "photometry-example.csv").read_text()
+BANDS = band_names("mars")  # the pipeline's: Mars's bands, then gray and RGB
 LINES = EXAMPLE.splitlines()
 # ``make fuzz`` raises the case count (MOONSHINE_FUZZ_CASES, as tests/test_fuzz.py).
 FUZZ = settings(max_examples=max(150, int(os.environ.get("MOONSHINE_FUZZ_CASES", "0")) // 2),
@@ -28,7 +31,8 @@ FUZZ = settings(max_examples=max(150, int(os.environ.get("MOONSHINE_FUZZ_CASES",
                 suppress_health_check=[HealthCheck.function_scoped_fixture])
 
 FIELD_VALUES = st.sampled_from(["nan", "-1", "0", "", "1e999", "2099-01-01T00:00:00Z", "x",
-                                "☾", "V", "mars", "-3.2", "1963-02-31T00:00:00Z"])
+                                "☾", "V", "mars", "-3.2", "1963-02-31T00:00:00Z", "gray", "r",
+                                "-1000", "1e308", "9" * 200_000])
 
 
 @st.composite
@@ -64,7 +68,8 @@ def test_photometry_fuzz(tmp_path):
         f = tmp_path / "p.csv"
         f.write_bytes(content)
         try:
-            ph = read_photometry(f, MARS_BANDS, strict=strict)
+            with np.errstate(over="raise", invalid="raise"):  # no silent inf or NaN flux
+                ph = read_photometry(f, BANDS, strict=strict)
             outcomes["loaded"] += 1
             for line, reason in ph.problems:  # every skipped row is reported with its line
                 assert isinstance(line, int) and line >= 1 and reason
