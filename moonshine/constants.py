@@ -12,6 +12,8 @@ C_KM_S = 299_792.458
 DAY_S = 86_400.0
 #: Total solar irradiance at 1 AU, W/m^2 (Kopp & Lean 2011, GRL 38, L01706: 1360.8 +- 0.5).
 SOLAR_FLUX_1AU = 1361.0
+#: Nominal solar radius, km (IAU 2015 Resolution B3): 0.27 deg seen from 1 AU.
+SUN_RADIUS_KM = 695_700.0
 
 #: Mean radii, km (DESIGN.md: surfaces are spheres unless a config says otherwise; IAU
 #: WGCCRE 2015 for Mars, 3389.50 km).

@@ -150,7 +150,7 @@ def _earthshine_transfer(ctx, out, eph, idx, grid):
     return idx[kept]
 
 
-@stage("transfer", "2", upstream=("ephemeris", "observability"),
+@stage("transfer", "3", upstream=("ephemeris", "observability"),
        sections=("grid", "target", "scene.brdf"))
 def transfer_stage(ctx, out):
     exp = ctx.exp

@@ -56,7 +56,13 @@ from moonshine.brdf import (
     simd_atan,
     simd_exp,
 )
-from moonshine.constants import AU_KM, EARTH_RADIUS_KM, MOON_RADIUS_KM, SOLAR_FLUX_1AU
+from moonshine.constants import (
+    AU_KM,
+    EARTH_RADIUS_KM,
+    MOON_RADIUS_KM,
+    SOLAR_FLUX_1AU,
+    SUN_RADIUS_KM,
+)
 from moonshine.grids import normalized, unit_vectors
 
 # Ten fixed lunar sample points (selenographic latitude, east longitude; degrees), five
@@ -107,9 +113,9 @@ def lunar_point_geometry(sun_km, moon_km, observer_km, moon_rot, lat_deg, lon_de
     (Moon body-fixed -> GCRS); the points are given by selenographic latitude and east
     longitude in degrees, ``(P,)``.  Returns a dict of ``(N, P, ...)`` arrays:
     ``position_km``, ``normal`` (unit), ``to_observer`` (unit vector point -> observer),
-    ``cos_obs`` (normal . to_observer), ``sunlit`` (the Sun is above the local horizon),
-    ``visible`` (the observer is above it) and ``usable`` (visible and not sunlit: the
-    point shows pure earthshine).
+    ``cos_obs`` (normal . to_observer), ``sunlit`` (some of the Sun's disk is above the
+    local horizon), ``visible`` (the observer is above it) and ``usable`` (visible and not
+    sunlit: the point shows pure earthshine).
     """
     u = unit_vectors(np.radians(lat_deg), np.radians(lon_deg))  # (P, 3) body-fixed
     normal = np.einsum("tij,pj->tpi", np.asarray(moon_rot, dtype=float), u)
@@ -117,7 +123,9 @@ def lunar_point_geometry(sun_km, moon_km, observer_km, moon_rot, lat_deg, lon_de
     to_obs = normalized(np.asarray(observer_km, dtype=float)[:, None, :] - position)
     cos_obs = np.einsum("tpi,tpi->tp", normal, to_obs)
     sun_side = np.einsum("tpi,tpi->tp", normal, np.asarray(sun_km, float)[:, None, :] - position)
-    sunlit = sun_side > 0
+    # The Sun's upper limb is up while d sin(altitude) > -R_sun: even a sliver of the disk
+    # at grazing incidence outshines the earthshine (about 1e-4 of sunlight).
+    sunlit = sun_side > -SUN_RADIUS_KM
     visible = cos_obs > 0
     return {"position_km": position, "normal": normal, "to_observer": to_obs,
             "cos_obs": cos_obs, "sunlit": sunlit, "visible": visible,
@@ -149,7 +157,7 @@ def sunlit_radiance(sun_km, moon_km, observer_km, moon_rot, lat_deg, lon_deg, ha
     to_sun = normalized(to_sun)
     cos_i = np.einsum("tpi,tpi->tp", geo["normal"], to_sun)
     cos_g = np.einsum("tpi,tpi->tp", to_sun, geo["to_observer"])
-    ok = geo["sunlit"] & geo["visible"]
+    ok = (cos_i > 0) & geo["visible"]  # the Sun's centre up (a setting limb's light is 0 here)
     f = hapke(np.where(ok, cos_i, 1.0), np.where(ok, geo["cos_obs"], 1.0), cos_g,
               **(hapke_params or {}))
     return np.where(ok, flux * cos_i * f, 0.0)

@@ -53,6 +53,7 @@ import numba
 import numpy as np
 from numba.extending import register_jitable
 
+from moonshine.constants import SUN_RADIUS_KM
 from moonshine.grids import normalized
 from moonshine.transport.earthshine import (
     EARTH_RADIUS_KM,
@@ -227,8 +228,11 @@ def _line_directions(frame, phi, depth_rad, offsets_rad):
 
 
 def _sunlit(position, normal, sun_km):
-    """Sine of the Sun's altitude above each point's horizon (positive: sunlit)."""
-    return np.einsum("...i,...i->...", normal, normalized(np.asarray(sun_km, float) - position))
+    """``sin(altitude) + sin(radius)`` of the Sun above each point's horizon: positive
+    while some of its disk is up (sunlit), as in the single-pixel model."""
+    to_sun = np.asarray(sun_km, float) - position
+    d = np.linalg.norm(to_sun, axis=-1)
+    return (np.einsum("...i,...i->...", normal, to_sun) + SUN_RADIUS_KM) / d
 
 
 def _dark_limit(frame, sign, depth, offsets, sun_km, moon_km, observer_km, iters=40):
@@ -266,7 +270,8 @@ def rim_samples(sun_km, moon_km, observer_km, lines=45, points=55, resolution_ar
     gnomonic (east, north) offsets from the disk centre; ``direction`` (n, S, 3) and
     ``center_direction`` (n, 3) unit vectors from the observer;
     ``on_disk`` (n, S); ``position_km``, ``normal`` (n, S, 3); ``cos_obs`` (n, S);
-    ``sun_sine`` (n, S) sine of the Sun's altitude (negative: dark); ``lat_deg``,
+    ``sun_sine`` (n, S) sine of the Sun's altitude plus that of its radius (negative:
+    dark, the whole disk below the horizon); ``lat_deg``,
     ``lon_deg`` (n,) selenographic coordinates of the point centres (NaN off the disk;
     with ``moon_rot``); ``frame`` (:func:`sky_frame`) and ``arc_deg`` (the spanned
     ``phi`` interval).
