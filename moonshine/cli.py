@@ -346,9 +346,16 @@ def _interrupted(signum, frame):
 
 
 def _interrupted_again(signum, frame):
-    """A second Ctrl-C or SIGTERM: the line (if the first did not get to it), exit 130."""
-    _say_interrupted()
-    os._exit(130)
+    """A second Ctrl-C or SIGTERM: the line (if the first did not get to it), exit 130.
+
+    Written to file descriptor 2 directly: the main thread may be inside a write to
+    ``sys.stderr``, which a handler must not re-enter."""
+    try:
+        if not _SAID.is_set():
+            _SAID.set()
+            os.write(2, b"interrupted\n")
+    finally:
+        os._exit(130)
 
 
 @main.command()

@@ -289,10 +289,12 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
         raise ValueError("give --budget K (or plan: {budget: K} in the config)")
     if budget < 1:
         raise ValueError(f"--budget must be a positive number of times or nights, got {budget}")
-    n_times = len(time_offsets(exp)[1])  # before any work: the candidates are fewer still
-    if budget > n_times:
-        raise ValueError(f"--budget {budget} exceeds the {n_times} times of the config's "
-                         "time span, before the observability limits remove any")
+    if getattr(exp, "observations", None) is None:  # a file's rows are its own instants
+        # Before any work: the candidates (times x sites, then observable) are fewer still.
+        n_rows = len(time_offsets(exp)[1]) * len(exp.observers)
+        if budget > n_rows:
+            raise ValueError(f"--budget {budget} exceeds the {n_rows} instants of the config's "
+                             "time span and sites, before the observability limits remove any")
     nights = cfg.nights if nights is None else nights
     bar_factory = progress or silent
     t0 = time.perf_counter()

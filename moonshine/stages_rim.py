@@ -35,7 +35,7 @@ SAMPLING_RULE = (
     "cut of each Earth pixel by the analytic ramp (linear height over a rectangular pixel)")
 
 
-@stage("transfer", "2", upstream=("ephemeris", "observability"),
+@stage("transfer", "3", upstream=("ephemeris", "observability"),
        sections=("grid", "target", "scene.brdf"), kinds=("rim",))
 def rim_transfer_stage(ctx, out):
     """Rows of A for every sample point of every observable instant (normally one)."""

@@ -487,4 +487,4 @@ def test_a_point_is_sunlit_while_the_suns_upper_limb_is_up(alt_deg, lit):
     geo = es.lunar_point_geometry(sun[None], np.zeros((1, 3)), np.array([[4e5, 0.0, 0.0]]),
                                   np.eye(3)[None], np.array([0.0]), np.array([0.0]))
     assert bool(geo["sunlit"][0, 0]) is lit and bool(geo["usable"][0, 0]) is not lit
-    assert bool(_sunlit(point, np.array([1.0, 0.0, 0.0]), sun) > 0) is lit
+    assert bool(_sunlit(point, np.array([1.0, 0.0, 0.0]), sun)) is lit

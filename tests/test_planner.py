@@ -171,5 +171,21 @@ def test_plan_command_writes_schedule_and_comparison(tmp_path):
     # More than the config's 192 times is refused before any stage runs.
     fresh = tmp_path / "fresh-cache"
     bad = run_cli("plan", path, "--cache-dir", fresh, "--budget", "193")
-    assert bad.returncode == 2 and "exceeds the 192 times" in bad.stderr
+    assert bad.returncode == 2 and "exceeds the 192 instants" in bad.stderr
     assert not any(p.is_file() for p in fresh.rglob("*"))
+
+
+def test_a_network_budget_is_bounded_by_instants_of_every_site(tmp_path):
+    """Three sites give three rows per time step: 200 (more than the 192 steps) is not
+    refused before the work, only against the candidates the limits leave."""
+    from moonshine.config import load
+    from moonshine.planner import run_plan
+
+    path = _config(tmp_path)
+    cfg = yaml.safe_load(path.read_text())
+    cfg["observer"] = [{"site": "boston"}, {"site": "mauna-loa"}, {"site": "boyden"}]
+    path.write_text(yaml.safe_dump(cfg))
+    with pytest.raises(ValueError, match=r"--budget 600 exceeds the 576 instants"):
+        run_plan(load(path), tmp_path / "cache", budget=600)
+    with pytest.raises(ValueError, match=r"--budget 200 exceeds the 132 candidate times"):
+        run_plan(load(path), tmp_path / "cache", budget=200)  # counted after the work

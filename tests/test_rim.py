@@ -170,9 +170,10 @@ def test_sampling_geometry(fig3_instant):
     assert np.allclose(np.diff(s["phi_deg"]), 160.0 / 9)
 
 
-def test_sunlit_samples_are_refused(fig3_instant):
+@pytest.mark.parametrize("sun_sine", [0.1, -0.002])  # -0.002: the upper limb (0.27 deg) up
+def test_sunlit_samples_are_refused(fig3_instant, sun_sine):
     s = _samples(fig3_instant, lines=2, points=3, resolution_arcsec=0.4, subsamples=1)
-    s["sun_sine"] = np.where(s["on_disk"], 0.1, np.nan)
+    s["sun_sine"] = np.where(s["on_disk"], sun_sine, np.nan)
     with pytest.raises(ValueError, match="sunlit"):
         rim.rim_matrix(s, fig3_instant["sun_km"], fig3_instant["earth_rot"], GRID)
 

@@ -227,12 +227,18 @@ def _line_directions(frame, phi, depth_rad, offsets_rad):
     return normalized(center + dr * e_r + dt * e_t)
 
 
-def _sunlit(position, normal, sun_km):
-    """``sin(altitude) + sin(radius)`` of the Sun above each point's horizon: positive
-    while some of its disk is up (sunlit), as in the single-pixel model."""
-    to_sun = np.asarray(sun_km, float) - position
-    d = np.linalg.norm(to_sun, axis=-1)
-    return (np.einsum("...i,...i->...", normal, to_sun) + SUN_RADIUS_KM) / d
+def _sun_sine(position, normal, sun_km):
+    """Sine of the Sun's altitude above each point's horizon."""
+    return np.einsum("...i,...i->...", normal, normalized(np.asarray(sun_km, float) - position))
+
+
+def _sunlit(position, normal, sun_km, sun_sine=None):
+    """Whether some of the Sun's disk is above each point's horizon (as in the single-pixel
+    model): ``sin(altitude) > -R_sun / d``; False where ``position`` is NaN (off the disk).
+    ``sun_sine``: :func:`_sun_sine` if already computed."""
+    d = np.linalg.norm(np.asarray(sun_km, float) - position, axis=-1)
+    s = _sun_sine(position, normal, sun_km) if sun_sine is None else sun_sine
+    return s > -SUN_RADIUS_KM / d
 
 
 def _dark_limit(frame, sign, depth, offsets, sun_km, moon_km, observer_km, iters=40):
@@ -241,7 +247,7 @@ def _dark_limit(frame, sign, depth, offsets, sun_km, moon_km, observer_km, iters
     def dark(phi):
         u = _line_directions(frame, sign * phi, depth, offsets)
         on, pos, nrm, _ = intersect_moon(u, observer_km, moon_km)
-        return not np.any(on & (np.nan_to_num(_sunlit(pos, nrm, sun_km), nan=-1.0) > 0))
+        return not np.any(on & _sunlit(pos, nrm, sun_km))
 
     if not dark(0.0):
         raise ValueError("the middle of the dark limb is sunlit: the Moon is too full for rim "
@@ -270,7 +276,7 @@ def rim_samples(sun_km, moon_km, observer_km, lines=45, points=55, resolution_ar
     gnomonic (east, north) offsets from the disk centre; ``direction`` (n, S, 3) and
     ``center_direction`` (n, 3) unit vectors from the observer;
     ``on_disk`` (n, S); ``position_km``, ``normal`` (n, S, 3); ``cos_obs`` (n, S);
-    ``sun_sine`` (n, S) sine of the Sun's altitude plus that of its radius (negative:
+    ``sun_sine`` (n, S) sine of the Sun's altitude (below minus the sine of its radius:
     dark, the whole disk below the horizon); ``lat_deg``,
     ``lon_deg`` (n,) selenographic coordinates of the point centres (NaN off the disk;
     with ``moon_rot``); ``frame`` (:func:`sky_frame`) and ``arc_deg`` (the spanned
@@ -304,7 +310,7 @@ def rim_samples(sun_km, moon_km, observer_km, lines=45, points=55, resolution_ar
            "pa_deg": radial_pa % 360.0, "sky_arcsec": sky(centers), "sub_sky_arcsec": sky(u),
            "direction": u, "center_direction": centers, "on_disk": on, "position_km": pos,
            "normal": nrm, "cos_obs": cos_obs,
-           "sun_sine": np.where(on, _sunlit(pos, nrm, sun_km), np.nan),
+           "sun_sine": np.where(on, _sun_sine(pos, nrm, sun_km), np.nan),
            "frame": frame, "arc_deg": (math.degrees(lo), math.degrees(hi)),
            "resolution_arcsec": float(resolution_arcsec), "subsamples": subsamples}
     if moon_rot is not None:
@@ -440,7 +446,8 @@ def rim_matrix(samples, sun_km, earth_rot, grid, hapke_params=None, supersample=
         point's sub-samples (off-disk sub-samples count as 0).
     """
     on = np.ascontiguousarray(samples["on_disk"])
-    if np.any(on & (np.nan_to_num(samples["sun_sine"], nan=-1.0) > 0.0)):
+    if np.any(on & _sunlit(samples["position_km"], samples["normal"], sun_km,
+                           samples["sun_sine"])):
         raise ValueError("some sub-samples are sunlit: their radiance is not earthshine "
                          "(use rim_samples, which keeps the lines on the dark limb)")
     sun = np.asarray(sun_km, float).reshape(3)
