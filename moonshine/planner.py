@@ -289,7 +289,7 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
         raise ValueError("give --budget K (or plan: {budget: K} in the config)")
     if budget < 1:
         raise ValueError(f"--budget must be a positive number of times or nights, got {budget}")
-    if getattr(exp, "observations", None) is None:  # a file's rows are its own instants
+    if exp.observations is None:  # a file's rows are its own instants
         # Before any work: the candidates (times x sites, then observable) are fewer still.
         n_rows = len(time_offsets(exp)[1]) * len(exp.observers)
         if budget > n_rows:

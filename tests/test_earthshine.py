@@ -477,14 +477,12 @@ def test_rows_from_astropy_geometry_match_the_ephemeris_rows(astropy_de421):
                                           (-0.29, False), (-2.0, False)])
 def test_a_point_is_sunlit_while_the_suns_upper_limb_is_up(alt_deg, lit):
     """The Sun's disk is 0.2665 deg in radius from 1 AU (asin(695,700 km / 1 AU)): a
-    point whose horizon cuts the disk is not an earthshine point, in the single-pixel
-    model and on the rim alike."""
-    from moonshine.transport.rim import _sunlit
-
+    point whose horizon cuts the disk is not an earthshine point (the rule the rim's
+    lines follow too)."""
     point = np.array([es.MOON_RADIUS_KM, 0.0, 0.0])  # lat 0, lon 0 of a Moon at the origin
     a = math.radians(alt_deg)
     sun = point + AU * np.array([math.sin(a), math.cos(a), 0.0])
     geo = es.lunar_point_geometry(sun[None], np.zeros((1, 3)), np.array([[4e5, 0.0, 0.0]]),
                                   np.eye(3)[None], np.array([0.0]), np.array([0.0]))
     assert bool(geo["sunlit"][0, 0]) is lit and bool(geo["usable"][0, 0]) is not lit
-    assert bool(_sunlit(point, np.array([1.0, 0.0, 0.0]), sun)) is lit
+    assert bool(es.sun_above_horizon(point, np.array([1.0, 0.0, 0.0]), sun)) is lit

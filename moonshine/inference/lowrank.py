@@ -42,7 +42,7 @@ EVIDENCE_RATIO = 0.5
 
 def applies(ne, n_seen, ratio):
     """Whether ``ne`` keeps its whitened rows and has at most ``ratio * n_seen`` of them."""
-    return getattr(ne, "B", None) is not None and ne.n_obs <= ratio * n_seen
+    return ne.B is not None and ne.n_obs <= ratio * n_seen
 
 
 def posterior_mean(B, P, z):

@@ -105,6 +105,17 @@ def solar_flux(distance_km):
     return SOLAR_FLUX_1AU * (AU_KM / np.asarray(distance_km, dtype=float)) ** 2
 
 
+def sun_above_horizon(position_km, normal, sun_km):
+    """Whether some of the Sun's disk is above the horizon of points (``position_km``,
+    unit ``normal``; arrays ``(..., 3)`` broadcasting with ``sun_km``); False for NaN.
+
+    The upper limb is up while ``d sin(altitude) = normal . (sun - position) > -R_sun``:
+    even a sliver of the disk at grazing incidence outshines earthshine (about 1e-4 of
+    sunlight), so such a point is not an earthshine point.
+    """
+    return np.einsum("...i,...i->...", normal, sun_km - position_km) > -SUN_RADIUS_KM
+
+
 def lunar_point_geometry(sun_km, moon_km, observer_km, moon_rot, lat_deg, lon_deg,
                          moon_radius_km=MOON_RADIUS_KM):
     """Position, normal and lighting flags of lunar surface points at each time.
@@ -122,10 +133,7 @@ def lunar_point_geometry(sun_km, moon_km, observer_km, moon_rot, lat_deg, lon_de
     position = np.asarray(moon_km, dtype=float)[:, None, :] + moon_radius_km * normal
     to_obs = normalized(np.asarray(observer_km, dtype=float)[:, None, :] - position)
     cos_obs = np.einsum("tpi,tpi->tp", normal, to_obs)
-    sun_side = np.einsum("tpi,tpi->tp", normal, np.asarray(sun_km, float)[:, None, :] - position)
-    # The Sun's upper limb is up while d sin(altitude) > -R_sun: even a sliver of the disk
-    # at grazing incidence outshines the earthshine (about 1e-4 of sunlight).
-    sunlit = sun_side > -SUN_RADIUS_KM
+    sunlit = sun_above_horizon(position, normal, np.asarray(sun_km, float)[:, None, :])
     visible = cos_obs > 0
     return {"position_km": position, "normal": normal, "to_observer": to_obs,
             "cos_obs": cos_obs, "sunlit": sunlit, "visible": visible,

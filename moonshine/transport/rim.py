@@ -62,6 +62,7 @@ from moonshine.transport.earthshine import (
     _hapke_emission_terms,
     _hapke_given_emission,
     solar_flux,
+    sun_above_horizon,
 )
 
 ARCSEC_RAD = math.pi / 648000.0
@@ -232,22 +233,13 @@ def _sun_sine(position, normal, sun_km):
     return np.einsum("...i,...i->...", normal, normalized(np.asarray(sun_km, float) - position))
 
 
-def _sunlit(position, normal, sun_km, sun_sine=None):
-    """Whether some of the Sun's disk is above each point's horizon (as in the single-pixel
-    model): ``sin(altitude) > -R_sun / d``; False where ``position`` is NaN (off the disk).
-    ``sun_sine``: :func:`_sun_sine` if already computed."""
-    d = np.linalg.norm(np.asarray(sun_km, float) - position, axis=-1)
-    s = _sun_sine(position, normal, sun_km) if sun_sine is None else sun_sine
-    return s > -SUN_RADIUS_KM / d
-
-
 def _dark_limit(frame, sign, depth, offsets, sun_km, moon_km, observer_km, iters=40):
     """Largest ``|phi|`` (radians, <= pi/2) on side ``sign`` up to which lines are all dark."""
 
     def dark(phi):
         u = _line_directions(frame, sign * phi, depth, offsets)
         on, pos, nrm, _ = intersect_moon(u, observer_km, moon_km)
-        return not np.any(on & _sunlit(pos, nrm, sun_km))
+        return not np.any(on & sun_above_horizon(pos, nrm, np.asarray(sun_km, float)))
 
     if not dark(0.0):
         raise ValueError("the middle of the dark limb is sunlit: the Moon is too full for rim "
@@ -446,11 +438,11 @@ def rim_matrix(samples, sun_km, earth_rot, grid, hapke_params=None, supersample=
         point's sub-samples (off-disk sub-samples count as 0).
     """
     on = np.ascontiguousarray(samples["on_disk"])
-    if np.any(on & _sunlit(samples["position_km"], samples["normal"], sun_km,
-                           samples["sun_sine"])):
+    sun = np.asarray(sun_km, float).reshape(3)
+    d = np.linalg.norm(sun - samples["position_km"], axis=-1)
+    if np.any(on & (np.nan_to_num(samples["sun_sine"], nan=-1.0) > -SUN_RADIUS_KM / d)):
         raise ValueError("some sub-samples are sunlit: their radiance is not earthshine "
                          "(use rim_samples, which keeps the lines on the dark limb)")
-    sun = np.asarray(sun_km, float).reshape(3)
     px = earth_pixels(grid, earth_rot, supersample)
     sun_hat = sun / np.linalg.norm(sun)
     cos_sun = px["normal"] @ sun_hat
