@@ -283,7 +283,7 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
                          "moonshine run")
     cfg = exp.plan or Plan()
     S.check_replaceable(plan_dir(exp), exp.name, cache_dir,  # before the work
-                        exp._path)
+                        exp._path, entries=S.PLAN_ENTRIES)
     budget = budget if budget is not None else cfg.budget
     if budget is None:
         raise ValueError("give --budget K (or plan: {budget: K} in the config)")
@@ -413,7 +413,7 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
             _figures(tmp / "figures", grid, x_true, maps, runs, design, utc, unit, res)
         return metrics
 
-    S.publish(plan_dir(exp), build, exp.name)
+    S.publish(plan_dir(exp), build, exp.name, entries=S.PLAN_ENTRIES)
     return metrics
 
 

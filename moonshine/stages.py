@@ -853,8 +853,6 @@ def write_fits(path, grid, x, band_names, what):
 def report_stage(ctx, out):
     import time
 
-    import h5py
-
     t_start = time.perf_counter()
     exp = ctx.exp
     grid = exp.grid.build()
@@ -878,8 +876,7 @@ def report_stage(ctx, out):
                  **score(x_var[i, k], x_true, grid, coverage, s_var[i, k])[0],
                  "strength": vdiags[i][k]["strength"]}
                 for i, v in enumerate(variants) for k, psnr in enumerate(levels)]
-    seconds = {name: float(ctx.inputs[name].attrs.get("seconds", 0.0))
-               for name in ctx.inputs.paths}
+    seconds = input_seconds(ctx)
     metrics = {**{k: runs[0][k] for k in ("psnr_db", "pearson_r", "ssim", "std_calibration",
                                           "regions", "hemispheres", "all_pixels", "strength")},
                "n_observations": int(tr["A"].shape[0]), "n_pixels": int(grid.n_pix),
@@ -926,24 +923,39 @@ def report_stage(ctx, out):
                                     json.loads(rc.attrs["variants"]),
                                     metrics["uniform_fit"]["psnr_db"])
         bar.update()
-        with h5py.File(tmp / "reconstruction.h5", "w") as f:
-            for name, data in (("x_hat", x_hat_l[0]), ("x_std", x_std_l[0]),
-                               ("x_true", x_true), ("coverage", coverage)):
-                f[name] = data
-            if len(levels) > 1:
-                f["x_hat_levels"] = x_hat_l
-                f["x_std_levels"] = x_std_l
-            f.attrs["config"] = exp.canonical_json()
-            f.attrs["psnr_db"] = levels
-            f.attrs["bands"] = exp.scene.bands
-        if exp.output.fits:
-            write_fits_maps(tmp, grid, x_hat_l[0], x_std_l[0], x_true, exp.scene.bands)
+        more = {"x_hat_levels": x_hat_l, "x_std_levels": x_std_l} if len(levels) > 1 else {}
+        write_products(tmp, exp, grid, exp.scene.bands,
+                       {"x_hat": x_hat_l[0], "x_std": x_std_l[0], "x_true": x_true,
+                        "coverage": coverage, **more}, psnr_db=levels)
         bar.update()
         seconds["report"] = time.perf_counter() - t_start
         return metrics
 
     publish(ctx.results_dir, build, ctx.exp.name)
     bar.close()
+
+
+def input_seconds(ctx):
+    """Seconds each upstream stage took when it was computed (its ``seconds`` attribute)."""
+    return {name: float(ctx.inputs[name].attrs.get("seconds", 0.0)) for name in ctx.inputs.paths}
+
+
+def write_products(folder, exp, grid, bands, datasets, **attrs):
+    """A result's ``reconstruction.h5`` (``datasets``, the canonical config, the bands and
+    ``attrs``) and, with ``output.fits``, the FITS maps of its ``x_hat``, ``x_std`` and
+    ``x_true``."""
+    import h5py
+
+    with h5py.File(folder / "reconstruction.h5", "w") as f:
+        for name, data in datasets.items():
+            f[name] = data
+        f.attrs["config"] = exp.canonical_json()
+        f.attrs["bands"] = bands
+        for key, value in attrs.items():
+            f.attrs[key] = value
+    if exp.output.fits:
+        write_fits_maps(folder, grid, datasets["x_hat"], datasets["x_std"], datasets["x_true"],
+                        bands)
 
 
 def _sha256(path):
@@ -975,27 +987,31 @@ def provenance(exp):
 
 #: What a results folder holds at its top level (every kind, and ``moonshine plan``).
 RESULT_ENTRIES = frozenset({
-    "metrics.json", "reconstruction.h5", "figures", "runs.csv", "runs.md", "plan.h5",
-    "plan.md", "schedule.csv", "x_hat.fits", "x_std.fits", "x_true.fits"})
+    "metrics.json", "reconstruction.h5", "figures", "runs.csv", "runs.md", "x_hat.fits",
+    "x_std.fits", "x_true.fits"})
+
+#: What `moonshine plan` writes: a run must not replace a plan of the same experiment.
+PLAN_ENTRIES = frozenset({"metrics.json", "figures", "plan.h5", "plan.md", "schedule.csv"})
 
 
 #: Files a result writes among its figures besides the PNGs.
 FIGURE_EXTRAS = frozenset({"sculpture_table.md"})
 
 
-def check_replaceable(folder, experiment, cache_dir=None, config=None):
+def check_replaceable(folder, experiment, cache_dir=None, config=None, entries=RESULT_ENTRIES):
     """Refuse to replace ``folder`` unless it is absent, empty or a results folder (its
-    ``metrics.json`` and nothing but :data:`RESULT_ENTRIES`, PNGs in ``figures``) of the
-    same ``experiment`` name, outside ``cache_dir``: publishing swaps the whole folder,
-    and must never delete a user's files, another experiment's result or the cache.
-    ``config``: the experiment file, named first in the refusal."""
+    ``metrics.json`` and nothing but ``entries``, PNGs in ``figures``) of the same
+    ``experiment`` name, outside ``cache_dir``: publishing swaps the whole folder, and must
+    never delete a user's files, another experiment's result, a plan or the cache.
+    ``entries``: :data:`RESULT_ENTRIES` or :data:`PLAN_ENTRIES`; ``config``: the experiment
+    file, named first in the refusal."""
     try:
-        _check_replaceable(folder, experiment, cache_dir)
+        _check_replaceable(folder, experiment, cache_dir, entries)
     except ValueError as e:
         raise ValueError(f"{config}: {e}" if config is not None else str(e)) from None
 
 
-def _check_replaceable(folder, experiment, cache_dir):
+def _check_replaceable(folder, experiment, cache_dir, entries):
     import os
     from pathlib import Path
 
@@ -1023,7 +1039,11 @@ def _check_replaceable(folder, experiment, cache_dir):
     if names and "metrics.json" not in names:
         raise ValueError(f"output.dir: {folder} exists and is not a moonshine results folder "
                          "(no metrics.json); give a new or empty folder")
-    foreign = sorted(names - RESULT_ENTRIES)
+    foreign = sorted(names - entries)
+    if foreign and set(foreign) <= (RESULT_ENTRIES | PLAN_ENTRIES):
+        what = "plan (moonshine plan)" if entries is RESULT_ENTRIES else "run's result"
+        raise ValueError(f"output.dir: {folder} holds a {what}, which publishing would "
+                         "delete; give another folder or remove it")
     if (folder / "figures").is_dir():  # figures are PNGs, named per band and run
         foreign += sorted(f"figures/{p.name}" for p in (folder / "figures").iterdir()
                           if not p.is_file() or (p.suffix != ".png"
@@ -1042,7 +1062,7 @@ def _check_replaceable(folder, experiment, cache_dir):
                          f"not {experiment!r}; give another folder or remove it")
 
 
-def publish(final, build, experiment):
+def publish(final, build, experiment, entries=RESULT_ENTRIES):
     """Write a results folder atomically: ``build(tmp)`` fills a temporary folder beside it.
 
     ``build`` returns the metrics dict, written last as ``metrics.json`` with the
@@ -1055,7 +1075,7 @@ def publish(final, build, experiment):
     from .cache import new_temporary
 
     final = Path(final)
-    check_replaceable(final, experiment)
+    check_replaceable(final, experiment, entries=entries)
     try:
         final.parent.mkdir(parents=True, exist_ok=True)
         tmp = new_temporary(final.parent, f".{final.name}.", folder_too=True)

@@ -103,9 +103,8 @@ def load_observations(exp, warn=True):
     from .scene import band_names
 
     t = exp.time  # {start, stop, step} (config.Experiment checks)
-    phot = photometry.read_photometry(
-        observations_path(exp), band_names(exp.scene.body), strict=exp.observations.strict,
-        span=(parse_utc(t.start), parse_utc(t.stop)))
+    phot = _read_once(observations_path(exp), tuple(band_names(exp.scene.body)),
+                      exp.observations.strict, (parse_utc(t.start), parse_utc(t.stop)))
     if phot.problems and warn:
         shown = "; ".join(phot.messages(5))
         more = f" (and {len(phot.problems) - 5} more)" if len(phot.problems) > 5 else ""
@@ -123,6 +122,24 @@ def load_observations(exp, warn=True):
                          f" no usable row in {phot.path} (its bands: "
                          f"{', '.join(sorted(present)) or 'none'}); list only those bands")
     return phot
+
+
+_READ = {}  # the last file parsed: the check before the stages and the ephemeris stage share it
+
+
+def _read_once(path, bands, strict, span):
+    """:func:`moonshine.photometry.read_photometry`, reusing the last result while the
+    file's bytes are unchanged (hashing takes milliseconds, parsing a large file seconds)."""
+    try:
+        digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError:
+        return photometry.read_photometry(path, bands, strict=strict, span=span)  # its error
+    key = (str(path.resolve()), digest, bands, strict, span)
+    if key not in _READ:
+        phot = photometry.read_photometry(path, bands, strict=strict, span=span)
+        _READ.clear()
+        _READ[key] = phot
+    return _READ[key]
 
 
 @_planet_stage("ephemeris", "2", sections=("observer", "time", "observations", "scene.body",
@@ -624,8 +641,6 @@ def _tables(folder, runs):
 def planet_report_stage(ctx, out):
     import time
 
-    import h5py
-
     t_start = time.perf_counter()
     exp = ctx.exp
     grid = exp.grid.build()
@@ -679,8 +694,7 @@ def planet_report_stage(ctx, out):
     n_real = int(tr.attrs.get("realizations", 1))
     shown, combined = combine_realizations(runs, results, n_real)
     first = combined[0]
-    seconds = {name: float(ctx.inputs[name].attrs.get("seconds", 0.0))
-               for name in ctx.inputs.paths}
+    seconds = S.input_seconds(ctx)
     metrics = {k: first[k] for k in ("psnr_db", "pearson_r", "ssim", "std_calibration",
                                      "lon_profile_r", "regions", "hemispheres", "n_observations",
                                      "n_pixels_seen", "n_pixels_scored",
@@ -725,16 +739,10 @@ def planet_report_stage(ctx, out):
 
                 resolution_figure(tmp / "figures" / "resolution.png", grid, ident[0],
                                   title=f"{_run_label(ident[1]['run'])}, {ident[1]['band']}: ")
-        with h5py.File(tmp / "reconstruction.h5", "w") as f:
-            for name, data in (("x_hat", x_hat_r[0]), ("x_std", x_std_r[0]), ("x_true", x_true),
-                               ("coverage", cover[0][0]), ("x_hat_runs", x_hat_r),
-                               ("x_std_runs", x_std_r)):
-                f[name] = data
-            f.attrs["config"] = exp.canonical_json()
-            f.attrs["runs"] = json.dumps([d for _, _, d in runs])
-            f.attrs["bands"] = bands
-        if exp.output.fits:
-            S.write_fits_maps(tmp, grid, x_hat_r[0], x_std_r[0], x_true, bands)
+        S.write_products(tmp, exp, grid, bands,
+                         {"x_hat": x_hat_r[0], "x_std": x_std_r[0], "x_true": x_true,
+                          "coverage": cover[0][0], "x_hat_runs": x_hat_r, "x_std_runs": x_std_r},
+                         runs=json.dumps([d for _, _, d in runs]))
         bar.update()
         seconds["report"] = time.perf_counter() - t_start
         return metrics

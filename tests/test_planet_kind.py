@@ -314,12 +314,22 @@ def test_a_band_without_usable_rows_is_refused_before_any_stage(tmp_path):
     assert not (tmp_path / "cache").exists() and not (tmp_path / "results").exists()
 
 
-def test_editing_the_photometry_file_recomputes(tmp_path):
+def test_editing_the_photometry_file_recomputes(tmp_path, monkeypatch):
+    """The check before the stages and the ephemeris stage parse the file once; an edit
+    (same size, so only its bytes tell) is parsed again and recomputes the stage."""
+    from moonshine import photometry
+
+    parsed = []
+    read = photometry.read_photometry
+    monkeypatch.setattr(photometry, "read_photometry",
+                        lambda *a, **k: parsed.append(a[0]) or read(*a, **k))
     path = photometry_config(tmp_path, ROWS[:3])
     first = run_to(path, tmp_path, until="ephemeris")["ephemeris"]
-    (tmp_path / "phot.csv").write_text("utc,observatory,band,magnitude,uncertainty\n"
-                                       + "\n".join(ROWS[:5]) + "\n")
+    assert len(parsed) == 1
+    edited = (tmp_path / "phot.csv").read_text().replace("-1.20", "-1.25")
+    (tmp_path / "phot.csv").write_text(edited)
     assert run_to(path, tmp_path, until="ephemeris")["ephemeris"] != first
+    assert len(parsed) == 2
 
 
 # --- `moonshine run` on a small planet config ---------------------------------------------

@@ -166,6 +166,31 @@ def test_another_experiments_result_is_not_replaced(tmp_path):
     check_replaceable(folder, "mars-sim")
 
 
+def test_a_run_and_a_plan_of_one_experiment_do_not_replace_each_other(tmp_path):
+    """Both folders hold metrics.json naming the experiment; what else they hold tells
+    a plan (plan.h5, schedule.csv) from a run's result (reconstruction.h5)."""
+    from moonshine.stages import PLAN_ENTRIES, check_replaceable, publish
+
+    plan, run = tmp_path / "plan", tmp_path / "run"
+
+    def planned(tmp):
+        (tmp / "schedule.csv").write_text("utc\n")
+        return {"experiment": "e"}
+
+    def reconstructed(tmp):
+        (tmp / "reconstruction.h5").write_bytes(b"")
+        return {"experiment": "e"}
+
+    publish(plan, planned, "e", entries=PLAN_ENTRIES)
+    publish(run, reconstructed, "e")
+    publish(plan, planned, "e", entries=PLAN_ENTRIES)  # each replaces its own kind
+    with pytest.raises(ValueError, match=r"output.dir: .*plan holds a plan \(moonshine plan\)"):
+        check_replaceable(plan, "e")
+    with pytest.raises(ValueError, match=r"output.dir: .*run holds a run's result"):
+        publish(run, planned, "e", entries=PLAN_ENTRIES)
+    assert (plan / "schedule.csv").exists() and (run / "reconstruction.h5").exists()
+
+
 def test_a_fixed_strength_too_small_is_a_value_error_naming_the_field():
     from moonshine.config import Reconstruction
     from moonshine.inference import accumulate, row_chunks
