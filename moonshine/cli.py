@@ -209,8 +209,9 @@ def _result_summary(path):
     if "headline_run" in m:
         head += f" for {m['headline_run']}"
     runs = len(m.get("runs", []))
-    return head + (f"; {runs} runs in metrics.json" if runs else "") + "; figures in " + \
-        str(Path(path).parent / "figures")
+    figures = Path(path).parent / "figures"
+    return head + (f"; {runs} runs in metrics.json" if runs else "") + (
+        f"; figures in {figures}" if figures.is_dir() else "")
 
 
 def _cache_dir(ctx, param, value):
@@ -362,12 +363,14 @@ def _interrupted_again(signum, frame):
 @click.argument("config", type=click.Path(readable=False))
 def validate(config):
     """Check an experiment file and print what it will run."""
-    from .pipeline import chain, check_inputs
+    from .pipeline import chain, check_inputs, results_dir
+    from .stages import check_replaceable
 
     exp = _load(config)
     _one_line_warnings()
     try:
         check_inputs(exp)
+        check_replaceable(results_dir(exp), exp.name, config=exp._path)  # as `run` will
     except ValueError as e:
         _fail(str(e))
     click.echo(f"{config}: valid {exp.kind} experiment '{exp.name}'; stages: "

@@ -192,11 +192,21 @@ def report_status(exp, key):
 
 def check_inputs(exp):
     """Refuse a bad input file before any stage runs, cached or not (``ValueError``): the
-    planet kind's photometry file is read whole, its skipped rows reported once."""
-    if exp.kind == "planet" and getattr(exp, "observations", None) is not None:
+    planet kind's photometry file is read whole, its skipped rows reported once; a truth
+    image or HDF5 map is read onto the grid (the config named, and the field)."""
+    if exp.kind == "planet" and exp.observations is not None:
         from .stages_planet import load_observations
 
         load_observations(exp)
+    if exp.kind != "sculpture" and exp.scene.truth.file is not None:
+        from .datasets import DataError
+        from .scene import truth_map
+
+        try:
+            truth_map(exp.scene.truth, exp.grid.build(), exp.scene.bands, exp.scene.body,
+                      exp._base_dir)
+        except DataError as e:
+            raise ValueError(f"{exp._path}: scene.truth.file: {e}") from None
 
 
 def run(exp, cache_dir, until=None, force=False, progress=None, summary=None, executor=None):

@@ -1084,6 +1084,8 @@ def publish(final, build, experiment, entries=RESULT_ENTRIES):
     try:
         (tmp / "figures").mkdir()
         metrics = {"experiment": experiment, **build(tmp)}
+        if not any((tmp / "figures").iterdir()):  # output.figures: false
+            (tmp / "figures").rmdir()
         (tmp / "metrics.json").write_text(json.dumps(_json_safe(metrics), indent=2))
         old = final.with_name(f".{final.name}.old")
         if final.exists():

@@ -1,6 +1,7 @@
 """The command line's contract: bad input is one line naming the option or file, the value
 and what is allowed, exit status 2, no traceback; ``--quiet`` keeps stderr empty."""
 
+import json
 import os
 import socket
 import time
@@ -294,12 +295,57 @@ def test_another_experiments_results_folder_is_refused_before_any_work(tmp_path)
     path.write_text(yaml.safe_dump(cfg))
     (tmp_path / "shared").mkdir()
     (tmp_path / "shared" / "metrics.json").write_text('{"experiment": "earth-year"}')
-    r = run_cli("run", path, "--cache-dir", tmp_path / "c", cwd=tmp_path)
-    assert _one_line_error(r).startswith(
-        f"error: {path}: output.dir: shared holds the result of experiment 'earth-year', "
-        "not 'ci-small'")
+    for args in (("run", path, "--cache-dir", tmp_path / "c"), ("validate", path)):
+        assert _one_line_error(run_cli(*args, cwd=tmp_path)).startswith(
+            f"error: {path}: output.dir: shared holds the result of experiment 'earth-year', "
+            "not 'ci-small'")
     assert not list((tmp_path / "c").rglob("*.h5"))
     assert not (tmp_path / "results").exists()
+
+
+def test_an_unreadable_truth_image_is_refused_before_any_work(tmp_path):
+    """A truth file that exists but is no image: one line naming the config, the field and
+    the file, from `validate` and before `run` computes a stage."""
+    import yaml
+
+    cfg = yaml.safe_load(CI.read_text())
+    cfg["scene"]["truth"] = {"file": "garbage.png"}
+    path = tmp_path / "mine.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    (tmp_path / "garbage.png").write_bytes(b"not a picture")
+    for args in (("validate", path), ("run", path, "--cache-dir", tmp_path / "c")):
+        assert _one_line_error(run_cli(*args, cwd=tmp_path)).startswith(
+            f"error: {path}: scene.truth.file: cannot read image {tmp_path / 'garbage.png'}: ")
+    assert not list((tmp_path / "c").rglob("*.h5"))
+
+
+def test_force_recomputes_every_stage_and_no_figures_means_no_folder(tmp_path):
+    """A cached rerun computes nothing; ``--force`` computes every stage again, to the same
+    numbers.  With ``output.figures: false`` there is no figures folder, and the summary
+    names none."""
+    import yaml
+
+    cfg = yaml.safe_load(CI.read_text())
+    cfg["output"]["figures"] = False
+    path = tmp_path / "ci.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    cache = ("--cache-dir", tmp_path / "c")
+
+    def statuses(*extra):
+        r = run_cli("run", path, *cache, *extra, cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+        lines = r.stdout.strip().splitlines()  # a table of the stages, then the summary
+        return [ln.split()[1] for ln in lines[:-1]], lines[-1]
+
+    first, _ = statuses()
+    metrics = (tmp_path / "results" / "ci-small" / "metrics.json").read_text()
+    cached, _ = statuses()
+    forced, summary = statuses("--force")
+    assert first == forced == ["computed"] * 7 and cached == ["cached"] * 7
+    after = json.loads((tmp_path / "results" / "ci-small" / "metrics.json").read_text())
+    assert after["psnr_db"] == json.loads(metrics)["psnr_db"]
+    assert not (tmp_path / "results" / "ci-small" / "figures").exists()
+    assert "figures" not in summary
 
 
 def test_summary_names_the_uniform_fit(tmp_path):

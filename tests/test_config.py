@@ -289,7 +289,9 @@ def test_input_files_resolve_from_the_config_folder(tmp_path):
     finds them), whatever the working directory."""
     folder = tmp_path / "exp"
     folder.mkdir()
-    (folder / "map.png").write_bytes(b"")  # validate checks existence; the run reads it
+    from PIL import Image
+
+    Image.new("L", (8, 4), 128).save(folder / "map.png")  # validate reads it onto the grid
     cfg = folder / "t.yaml"
     cfg.write_text(yaml.safe_dump(_with(cfg, lambda d: d.update(
         scene={"truth": {"file": "map.png"}}))))

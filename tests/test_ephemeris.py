@@ -375,3 +375,22 @@ def test_illuminated_fraction_and_phase_angle_match_astropy(astropy_de421, targe
     assert phase.min() < 3.0 and phase.max() > (170.0 if target == "moon" else 35.0)
     np.testing.assert_allclose(out["illuminated_fraction"], frac, rtol=0, atol=1e-9)
     np.testing.assert_allclose(out["phase_angle_deg"], phase, rtol=0, atol=1e-6)
+
+
+def test_missing_ephemeris_names_the_package(monkeypatch, tmp_path):
+    """No skyfield-data, or a skyfield-data without de421.bsp: an error saying what to
+    install (nothing is downloaded)."""
+    import importlib.util
+
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "skyfield_data" else find_spec(name, *a))
+    E.load_kernel.cache_clear()
+    try:
+        with pytest.raises(E.EphemerisError, match="pip install skyfield-data"):
+            E.load_kernel()
+        monkeypatch.setattr(E, "_data_dir", lambda: tmp_path)
+        with pytest.raises(E.EphemerisError, match=r"de421.bsp is missing: reinstall"):
+            E.load_kernel()
+    finally:
+        E.load_kernel.cache_clear()  # the next caller loads the real kernel again

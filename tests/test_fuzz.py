@@ -92,8 +92,7 @@ def test_fuzzed_configs_fail_cleanly(path, tmp_path):
             msg = str(e)
             outcomes["rejected"] += 1
             assert "\n" not in msg and msg.startswith(str(f))
-            # A removed section may surface as the check that needed it (e.g. time).
-            assert named in msg or e.field is None or "time" in msg, msg
+            assert named in msg, msg
 
     case()
     assert outcomes["rejected"] > 0

@@ -77,6 +77,48 @@ def test_resolution_is_that_of_the_transfer_matrix(ci_run):
     assert strength == pytest.approx(float(np.ravel(solved)[0]), rel=1e-12)
 
 
+def test_posterior_std_is_that_of_the_dense_posterior(ci_run):
+    """The published ``x_std`` against ``sigma sqrt(diag((A^T A + alpha Q')^-1))`` inverted
+    densely by numpy from the transfer file's rows, at the Gaussian strength metrics.json
+    reports (``alpha = strength tr(A^T A) / tr(Q)``, ``Q' = Q + 1e-6 mean(diag Q) I``, the
+    module docstring of :mod:`moonshine.inference.gaussian`)."""
+    from moonshine.config import load
+
+    work, first, _ = ci_run
+    assert first.returncode == 0, first.stderr
+    (rec,), (tr,), (ob,) = ((work / "cache" / s).glob("*.h5")
+                            for s in ("reconstruct", "transfer", "observe"))
+    out = work / "results" / "ci-small" / "reconstruction.h5"
+    with h5py.File(rec, "r") as f, h5py.File(tr, "r") as t, h5py.File(ob, "r") as o, \
+            h5py.File(out, "r") as r:
+        strength = float(np.ravel(json.loads(f.attrs["diagnostics"])[0]["gaussian_strength"])[0])
+        A, sigma, x_std = t["A"][:], float(o["sigma_levels"][0, 0]), r["x_std"][0]
+    D, w = load(CONFIG).grid.build().differences()
+    Q = (D.T @ (w[:, None] * D.toarray()))
+    H = A.T @ A
+    alpha = strength * np.trace(H) / np.trace(Q)
+    Qp = Q + 1e-6 * np.mean(np.diag(Q)) * np.eye(len(Q))
+    ref = sigma * np.sqrt(np.diag(np.linalg.inv(H + alpha * Qp)))
+    assert np.allclose(x_std, ref, rtol=1e-7, atol=0)
+
+
+def test_observations_are_the_transfer_of_the_truth_plus_the_stated_noise(ci_run):
+    """``y_clean = A x_true`` (the transfer file's rows, the scene's map); the noise level is
+    the peak signal over 10^(PSNR/20) (DESIGN.md), and the drawn noise has that std."""
+    work, first, _ = ci_run
+    assert first.returncode == 0, first.stderr
+    (tr,), (ob,), (sc,) = ((work / "cache" / s).glob("*.h5")
+                           for s in ("transfer", "observe", "scene"))
+    with h5py.File(tr, "r") as t, h5py.File(ob, "r") as o, h5py.File(sc, "r") as c:
+        A, x_true = t["A"][:], c["x_true"][0]
+        y_clean, y, sigma = o["y_clean"][0], o["y_levels"][0, 0], float(o["sigma_levels"][0, 0])
+    assert np.allclose(y_clean, A @ x_true, rtol=1e-12, atol=0)
+    assert sigma == pytest.approx(np.max(np.abs(A @ x_true)) / 1000.0, rel=1e-12)  # 60 dB
+    e = (y - y_clean) / sigma
+    n = len(e)  # the sample std of n standard normals: 1 +- 1/sqrt(2n); 5 of those allowed
+    assert abs(np.std(e) - 1.0) < 5 / np.sqrt(2 * n) and abs(np.mean(e)) < 5 / np.sqrt(n)
+
+
 def test_uniform_fit_is_the_least_squares_level_of_the_observations(ci_run):
     """metrics.json ``uniform_fit`` (from the normal equations) against ``s.y / s.s`` with
     ``s = A 1`` from the transfer file and ``y`` from the observe file."""

@@ -364,6 +364,16 @@ def test_moonshine_run_small_planet_config(tmp_path):
     ident = m["identifiability"]
     assert ident["run"]["sampling"] == "uniform" and ident["band"] == "gray"
     assert 0.0 < ident["dof"] <= 16.0
+    # Each run's map reproduces its own observations (its rows of the transfer file) to
+    # within the noise: the evidence-optimal fit leaves chi2 / n = 1 - dof / n < 1.
+    (tr,), (ob,), (rc,) = ((tmp_path / "cache" / s).glob("*.h5")
+                           for s in ("transfer", "observe", "reconstruct"))
+    with h5py.File(tr) as t, h5py.File(ob) as o, h5py.File(rc) as r:
+        rows, off, A = t["sampling_rows"][:], t["sampling_offsets"][:], t["A"][:]
+        for k in range(2):
+            y = o["y_runs"][0, 0, off[k]:off[k + 1]]
+            fit = A[rows[off[k]:off[k + 1]]] @ r["x_hat_runs"][k, 0]
+            assert 0.1 < np.mean(((fit - y) / o["sigma_runs"][k, 0, 0]) ** 2) < 1.0
 
 
 def test_realizations_report_the_mean_and_spread_of_repeats(tmp_path):

@@ -149,6 +149,9 @@ def test_plan_command_writes_schedule_and_comparison(tmp_path):
     for r in m["runs"]:
         assert r["n_observations"] == 6 and r["mean_posterior_std"] > 0
         assert np.isfinite(r["psnr_db"])
+    # The planned set leaves less posterior variance than any other design of its size.
+    traces = [r["trace_posterior_cov"] for r in m["runs"]]
+    assert traces[0] < min(traces[1:])
     # Greedy's tracked trace is the exact posterior trace of the planned set.
     assert m["greedy_trace_final"] == pytest.approx(m["runs"][0]["trace_posterior_cov"],
                                                     rel=1e-6)

@@ -225,3 +225,27 @@ def test_fits_maps_place_each_pixel_at_its_longitude_and_latitude(tmp_path):
     np.testing.assert_allclose(cube[1], world_lat, atol=1e-9)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["x_hat.fits", "x_std.fits",
                                                          "x_true.fits"]
+
+
+def test_score_regions_by_hand():
+    """On 30-deg columns (centres -165, -135, ..., 165 E) the Americas (-170..-30 E) are the
+    five columns -165..-45 and Africa-Eurasia (-20..150 E) the six -15..135.  An error of
+    0.1 on the Americas alone (peak 1) scores 20 dB there.  The column -105 E is unseen:
+    left out of the seen scores (the west has 4 erring columns of 5 seen, all 11 seen
+    columns 4) but not of ``all_pixels`` (5 of 12)."""
+    from moonshine.stages import score
+
+    grid = LatLonGrid(12, 6)
+    lon = np.degrees(grid.lon_rad)
+    truth = np.where(np.arange(grid.n_pix) % 2 == 0, 1.0, 0.0)  # peak 1, not constant
+    err = (lon > -170) & (lon < -30)
+    est = truth + 0.1 * err
+    coverage = np.where(np.isclose(lon, -105), 0.0, 1.0)
+    m, seen = score(est, truth, grid, coverage)
+    assert seen.sum() == 66
+    assert m["regions"]["americas"]["psnr_db"] == pytest.approx(20.0)
+    assert m["regions"]["africa_eurasia"]["psnr_db"] == np.inf
+    assert m["hemispheres"]["west"]["psnr_db"] == pytest.approx(20.0 + 10 * np.log10(5 / 4))
+    assert m["hemispheres"]["east"]["psnr_db"] == np.inf
+    assert m["psnr_db"] == pytest.approx(20.0 + 10 * np.log10(11 / 4))
+    assert m["all_pixels"]["psnr_db"] == pytest.approx(20.0 + 10 * np.log10(12 / 5))
