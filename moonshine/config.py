@@ -172,7 +172,9 @@ def parse_utc(value):
         dt = datetime(value.year, value.month, value.day)
     elif isinstance(value, str):
         try:
-            dt = datetime.fromisoformat(value.strip().replace("Z", "+00:00"))
+            text = value.strip()
+            text = text[:-1] + "+00:00" if text[-1:] in ("Z", "z") else text
+            dt = datetime.fromisoformat(text)
         except ValueError:
             raise ValueError("must be an ISO 8601 UTC time like 2010-01-01T00:00:00Z") from None
     else:
@@ -663,18 +665,44 @@ class Reconstruction(Strict):
     _strength = field_validator("strength")(_auto_or_positive)
 
 
+class Site(Strict):
+    """An observatory of a photometry file (WGS84 geodetic, as ``observer``)."""
+
+    lat_deg: Float = Field(ge=-90, le=90)
+    lon_deg: Float = Field(ge=-180, le=360)
+    elevation_m: Float = Field(0.0, ge=-500, le=9000)
+
+    def coordinates(self):
+        return (self.lat_deg, self.lon_deg, self.elevation_m)
+
+
 class Observations(Strict):
     """A photometry file to fit (``moonshine.photometry``; planet kind).
 
     ``strict``: refuse the file if any row is bad (else bad rows are skipped, counted
     and reported with their line numbers).  ``simulate``: keep the file's times,
     observatories, bands and uncertainties but replace its values by a simulation of
-    the scene (the simulated twin of a real data set).
+    the scene (the simulated twin of a real data set).  ``sites``: observatories the
+    file may name besides the built-in ones, ``{name: {lat_deg, lon_deg, elevation_m}}``.
     """
 
     file: str
     strict: Bool = False
     simulate: Bool = False
+    sites: dict[str, Site] = Field(default_factory=dict)
+
+    @field_validator("sites")
+    @classmethod
+    def _site_names(cls, v):
+        from .photometry import OBSERVATORIES
+
+        for name in v:
+            if not re.fullmatch(r"[a-z0-9]+(-[a-z0-9]+)*", name) or name in OBSERVATORIES:
+                raise ValueError(f"site name {name!r} must be new and written in lower case "
+                                 "with dashes (e.g. pic-du-midi): the file's observatory "
+                                 "column is matched to it ignoring case, spaces and "
+                                 "underscores")
+        return v
 
 
 class SculptureGrid(Strict):

@@ -10,9 +10,10 @@ A CSV file (UTF-8), one measurement per line::
     1963-02-04T21:30:00Z,le-houga,730nm,,          # a gap: this band was not measured
 
 Columns are named by the header line (the first line that is not a comment), in any
-order: ``utc`` (ISO 8601, UTC; inside the DE421 span), ``observatory`` (a site of
-:data:`moonshine.ephemeris.SITES` -- ``boyden``, ``le-houga``, ``boston``,
-``mauna-loa`` -- or ``geocenter``; case, spaces and underscores are forgiven:
+order: ``utc`` (ISO 8601 with a time of day, UTC unless it states an offset; inside
+the DE421 span), ``observatory`` (a site of :data:`moonshine.ephemeris.SITES` --
+``boyden``, ``le-houga``, ``boston``, ``mauna-loa`` --, ``geocenter``, or a site the
+experiment names in ``observations.sites``; case, spaces and underscores are forgiven:
 ``Le Houga`` is ``le-houga``), ``band`` (for Mars one of
 :data:`moonshine.datasets.MARS_BANDS`, e.g. ``V``, ``B``, ``U``, ``730nm``),
 ``uncertainty``, and ``magnitude`` or ``flux`` (or both columns, one filled per row).
@@ -27,13 +28,17 @@ Other columns are ignored (and listed in the report).
   bypasses the solar magnitudes) -- with its ``uncertainty`` in the same unit.
 
 An empty value (or ``nan``, ``-``) is a missing measurement: counted, not an error (the
-1963-65 spectra have many gaps).  A bad row -- unparseable time, time outside DE421,
-unknown band or observatory, unparseable or non-finite value, negative flux, a missing,
-unparseable or non-positive uncertainty, both magnitude and flux given, the wrong
-number of fields, or a repeat of the same (utc, observatory, band) -- is reported as
-``file:line: reason``.  :func:`read_photometry` with ``strict=True`` refuses a file
-with any bad row; otherwise bad rows are skipped and counted.  Nothing is dropped
-silently: every non-comment line is a used, missing, outside-the-window or bad row.
+1963-65 spectra have many gaps).  A bad row -- unparseable time or one without a time of
+day, time outside DE421, unknown band or observatory, unparseable or non-finite value,
+a flux not above 0 or not below the Sun's (1), a magnitude outside -27 to 40, a missing,
+unparseable or non-positive uncertainty, one larger than the value it qualifies (a
+relative error above 100%: for a flux it is in flux units), both magnitude and flux
+given, the wrong number of fields, an unclosed quote, or a repeat of the same (utc,
+observatory, band) -- is reported as ``file:line: reason``.  :func:`read_photometry`
+with ``strict=True`` refuses a file with any bad row; otherwise bad rows are skipped and
+counted.  Nothing is dropped silently: every non-comment line is a used, missing,
+outside-the-window or bad row (and the pipeline lists the measurements its observability
+limits leave out, and those far from the rest of their band, :func:`suspect_rows`).
 
 The model (``moonshine.transport.planet``) predicts the irradiance in W/m^2 for the
 total solar irradiance ``SOLAR_FLUX_1AU`` at 1 AU, in every band alike; a relative
@@ -54,6 +59,7 @@ coefficient depends somewhat on wavelength).
 
 import csv
 import math
+import re
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -122,10 +128,11 @@ def to_model_units(flux):
     return SOLAR_FLUX_1AU * np.asarray(flux, float)
 
 
-def observatory_name(text):
-    """Canonical observatory name (``'Le Houga'`` -> ``'le-houga'``), or None if unknown."""
+def observatory_name(text, known=OBSERVATORIES):
+    """Canonical observatory name (``'Le Houga'`` -> ``'le-houga'``), or None if not one of
+    ``known``."""
     name = "-".join(str(text).strip().lower().replace("_", " ").split())
-    return name if name in OBSERVATORIES else None
+    return name if name in known else None
 
 
 @dataclass
@@ -187,17 +194,27 @@ MIN_RELATIVE_UNCERTAINTY = 1e-6
 #: 1 AU (V -26.76), and nothing fainter than 40 is measured (deep fields reach about 31).
 MAGNITUDE_RANGE = (-27.0, 40.0)
 
+#: Largest relative uncertainty a row may state: beyond 100% a value says nothing, and a
+#: flux's uncertainty given in magnitudes (0.01 on a flux of 1e-10) lands far beyond.
+MAX_RELATIVE_UNCERTAINTY = 1.0
 
-def _check_row(rec, bands):
+_TIME_OF_DAY = re.compile(r"\d[Tt ]\d")  # a date, then its time: 1963-02-04T21:30
+
+
+def _check_row(rec, bands, sites):
     """``(values, None)`` for a usable row or ``(None, reason)`` for a bad one."""
+    text = rec["utc"].strip()
+    if not _TIME_OF_DAY.search(text):
+        return None, (f"utc {text!r} has no time of day (Mars turns 15 deg an hour): give "
+                      "it, e.g. 1963-02-04T21:30:00Z")
     try:
-        when = parse_utc(rec["utc"])
+        when = parse_utc(text)
     except ValueError as e:
-        return None, f"utc {rec['utc'].strip()!r} {e}"
-    site = observatory_name(rec["observatory"])
+        return None, f"utc {text!r} {e}"
+    site = observatory_name(rec["observatory"], sites)
     if site is None:
-        return None, (f"unknown observatory {rec['observatory'].strip()!r} "
-                      f"(one of {', '.join(OBSERVATORIES)})")
+        return None, (f"unknown observatory {rec['observatory'].strip()!r} (one of "
+                      f"{', '.join(sites)}; name others in observations.sites)")
     name = rec["band"].strip()
     band = bands.get(name, bands.get(name.lower()))
     if band is None:
@@ -215,11 +232,16 @@ def _check_row(rec, bands):
     mag, flux, unc = values.get("magnitude"), values.get("flux"), values.get("uncertainty")
     if mag is not None and flux is not None:
         return None, "give magnitude or flux, not both"
-    if flux is not None and flux < 0:
-        return None, f"negative flux {flux:g}"
+    if flux is not None and flux <= 0:
+        return None, f"flux {flux:g} must be > 0 (a planet's reflected light)"
+    if flux is not None and flux >= 1.0:
+        return None, (f"flux {flux:g} is not below the Sun's at 1 AU (1): the flux column is "
+                      "F / F_sun(1 AU), about 1e-10 for Mars")
     if mag is not None and band not in SOLAR_MAGNITUDES:
+        hint = (f"; Johnson {band.upper()} is written {band.upper()}"
+                if band.upper() in SOLAR_MAGNITUDES else "")
         return None, (f"band {band} has no solar magnitude to convert a magnitude (give its "
-                      f"flux, or use one of {', '.join(SOLAR_MAGNITUDES)})")
+                      f"flux, or use one of {', '.join(SOLAR_MAGNITUDES)}{hint})")
     if mag is not None and not MAGNITUDE_RANGE[0] <= mag <= MAGNITUDE_RANGE[1]:
         return None, (f"magnitude {mag:g} is outside {MAGNITUDE_RANGE[0]:g} to "
                       f"{MAGNITUDE_RANGE[1]:g} (brighter than the Sun, or fainter than "
@@ -246,25 +268,38 @@ def _check_row(rec, bands):
         return None, (f"uncertainty {unc:g} is below {MIN_RELATIVE_UNCERTAINTY:g} of the "
                       "value (1 ppm): more precise than photometry, and than the solver "
                       "can use")
+    if rel > MAX_RELATIVE_UNCERTAINTY:
+        unit = "magnitudes" if mag is not None or "magnitude" in rec and flux is None else \
+            "flux units (F / F_sun), not magnitudes"
+        return None, (f"uncertainty {unc:g} is more than the value itself (relative "
+                      f"{rel:.3g}); it is in {unit}")
     return (when, site, band, f, sigma, rel), None
 
 
-def read_photometry(path, bands, strict=False, span=None):
+def read_photometry(path, bands, strict=False, span=None, sites=()):
     """Read a photometry file (module docstring); return :class:`Photometry`.
 
     ``bands``: the band names the experiment's body knows (matched exactly, or ignoring
     case where that is unambiguous);
     ``strict``: raise :class:`PhotometryError` listing the bad rows if there is any;
     ``span``: optional ``(start, stop)`` aware datetimes: rows outside are counted in
-    ``outside`` (not bad).  A file without a usable header is always refused.
+    ``outside`` (not bad); ``sites``: observatory names accepted besides
+    :data:`OBSERVATORIES`.  A file without a usable header is always refused.
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8-sig")  # a spreadsheet's byte-order mark too
+        raw_bytes = path.read_bytes()
     except FileNotFoundError:
         raise PhotometryError(f"{path}: no such photometry file") from None
-    except (OSError, UnicodeDecodeError) as e:
+    except OSError as e:
         raise PhotometryError(f"{path}: cannot read: {e}") from None
+    try:
+        text = raw_bytes.decode("utf-8-sig")  # a spreadsheet's byte-order mark too
+    except UnicodeDecodeError as e:
+        line = raw_bytes[:e.start].count(b"\n") + 1
+        raise PhotometryError(f"{path}:{line}: byte {raw_bytes[e.start]:#04x} is not UTF-8: "
+                              "save the file as UTF-8") from None
+    sites = OBSERVATORIES + tuple(s for s in sites if s not in OBSERVATORIES)
     # Exact names first; case-insensitive only where that is unambiguous (RGB b, Johnson B).
     lower = [b.lower() for b in bands]
     known = {b: b for b in bands} | {
@@ -275,7 +310,7 @@ def read_photometry(path, bands, strict=False, span=None):
         if not raw.strip() or raw.lstrip().startswith("#"):
             continue
         try:
-            fields = next(csv.reader([raw]))
+            fields = next(csv.reader([raw], strict=True))  # strict: an unclosed quote too
         except csv.Error as e:  # e.g. a field beyond the csv module's 128 KiB limit
             if header is None:
                 raise PhotometryError(f"{path}:{number}: unreadable header: {e}") from None
@@ -295,7 +330,7 @@ def read_photometry(path, bands, strict=False, span=None):
         if len(fields) != len(header):
             problems.append((number, f"expected {len(header)} fields, got {len(fields)}"))
             continue
-        values, reason = _check_row(dict(zip(header, fields, strict=True)), known)
+        values, reason = _check_row(dict(zip(header, fields, strict=True)), known, sites)
         if reason is not None:
             problems.append((number, reason))
             continue
@@ -324,6 +359,39 @@ def read_photometry(path, bands, strict=False, span=None):
         flux=np.array(cols[4], dtype=float), sigma=np.array(cols[5], dtype=float),
         rel_sigma=np.array(cols[6], dtype=float), problems=problems, outside=outside,
         ignored_columns=ignored)
+
+
+#: Robust standard deviations (1.4826 median absolute deviations) from its band's median
+#: disk albedo beyond which a measurement is suspect (:func:`suspect_rows`).
+SUSPECT_Z = 5.0
+
+
+def suspect_rows(flux, sigma, uniform):
+    """Measurements far from the rest of their band: ``[(band index, row, albedo, median, z)]``.
+
+    ``flux``, ``sigma`` (n_bands, n_rows), NaN where absent; ``uniform`` (n_rows,): the
+    model flux of a uniform planet of albedo 1 at each row's geometry (the row sums of
+    ``A``).  ``flux / uniform`` is a row's disk-averaged albedo, which the turning face
+    moves by tens of percent; a slip in a magnitude's sign or a flux's unit moves it by a
+    factor of 2 or more.  A row is suspect when that albedo is more than
+    :data:`SUSPECT_Z` robust standard deviations from its band's median and more than
+    ``SUSPECT_Z`` of its own uncertainties (bands with fewer than 5 values are skipped).
+    """
+    out = []
+    with np.errstate(divide="ignore", invalid="ignore"):
+        albedo, err = flux / uniform, sigma / uniform
+    for b in range(albedo.shape[0]):
+        rows = np.flatnonzero(np.isfinite(albedo[b]) & (uniform > 0))
+        if len(rows) < 5:
+            continue
+        a = albedo[b, rows]
+        med = np.median(a)
+        spread = 1.4826 * np.median(np.abs(a - med))
+        dev = np.abs(a - med)
+        far = (dev > SUSPECT_Z * spread) & (dev > SUSPECT_Z * err[b, rows])
+        out += [(b, int(r), float(v), float(med), float(d / spread) if spread > 0 else np.inf)
+                for r, v, d in zip(rows[far], a[far], dev[far], strict=True)]
+    return out
 
 
 def write_photometry(path, rows, comments=()):

@@ -324,6 +324,9 @@ def _solve(ne, grid, rec, tick):
     from .inference.priors import gaussian_precision
     from .inference.sparse import sparse_map
 
+    if not np.any(ne.AtA.diagonal() > 0):
+        raise ValueError("the observations see no pixel of the map (every row of the "
+                         "transfer matrix is zero): there is nothing to reconstruct")
     D, w = grid.differences()
     Q = gaussian_precision(D, w)
     streamed = isinstance(ne, op.StreamedNormalEquations)  # the matrix-free path (CG)

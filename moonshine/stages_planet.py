@@ -104,15 +104,18 @@ def load_observations(exp, warn=True):
 
     t = exp.time  # {start, stop, step} (config.Experiment checks)
     phot = _read_once(observations_path(exp), tuple(band_names(exp.scene.body)),
-                      exp.observations.strict, (parse_utc(t.start), parse_utc(t.stop)))
+                      exp.observations.strict, (parse_utc(t.start), parse_utc(t.stop)),
+                      tuple(exp.observations.sites))
     if phot.problems and warn:
         shown = "; ".join(phot.messages(5))
         more = f" (and {len(phot.problems) - 5} more)" if len(phot.problems) > 5 else ""
         warnings.warn(f"skipped {len(phot.problems)} bad row(s) of {phot.path}: {shown}{more}",
                       stacklevel=2)
     if not len(phot.line):
-        raise ValueError(f"{phot.path}: no usable rows inside the time window "
-                         f"{t.start} .. {t.stop}")
+        why = f"{len(phot.problems)} bad" + (f", first {phot.messages(1)[0]}"
+                                             if phot.problems else "")
+        raise ValueError(f"{phot.path}: no usable rows ({why}; {len(phot.outside)} outside the "
+                         f"time window {t.start} .. {t.stop})")
     # A band needs a measured value (or, to be simulated, a stated uncertainty).
     valued = phot.rel_sigma if exp.observations.simulate else phot.flux
     present = set(phot.band[np.isfinite(valued)])
@@ -127,22 +130,22 @@ def load_observations(exp, warn=True):
 _READ = {}  # the last file parsed: the check before the stages and the ephemeris stage share it
 
 
-def _read_once(path, bands, strict, span):
+def _read_once(path, bands, strict, span, sites):
     """:func:`moonshine.photometry.read_photometry`, reusing the last result while the
     file's bytes are unchanged (hashing takes milliseconds, parsing a large file seconds)."""
     try:
         digest = hashlib.sha256(path.read_bytes()).hexdigest()
     except OSError:
-        return photometry.read_photometry(path, bands, strict=strict, span=span)  # its error
-    key = (str(path.resolve()), digest, bands, strict, span)
+        return photometry.read_photometry(path, bands, strict, span, sites)  # its error
+    key = (str(path.resolve()), digest, bands, strict, span, sites)
     if key not in _READ:
-        phot = photometry.read_photometry(path, bands, strict=strict, span=span)
+        phot = photometry.read_photometry(path, bands, strict, span, sites)
         _READ.clear()
         _READ[key] = phot
     return _READ[key]
 
 
-@_planet_stage("ephemeris", "2", sections=("observer", "time", "observations", "scene.body",
+@_planet_stage("ephemeris", "3", sections=("observer", "time", "observations", "scene.body",
                                             "scene.bands"))
 def planet_ephemeris_stage(ctx, out):
     exp = ctx.exp
@@ -158,7 +161,8 @@ def planet_ephemeris_stage(ctx, out):
     for site in sorted({s for _, s in instants}):
         sel = np.array([i for i, (_, s) in enumerate(instants) if s == site])
         t = ts.from_datetimes([instants[i][0] for i in sel])
-        coords = None if site == "geocenter" else ephemeris.SITES[site]
+        coords = (None if site == "geocenter" else ephemeris.SITES[site]
+                  if site in ephemeris.SITES else exp.observations.sites[site].coordinates())
         data = ephemeris.compute(t, coords, target=exp.target.body)
         data["jd_tt"] = np.atleast_1d(t.tt)
         for k, v in data.items():
@@ -339,7 +343,7 @@ _scene = STAGES[(None, "scene")]
 stage("scene", extends("scene", "1"), _scene.upstream, _scene.sections, KIND)(_scene.run)
 
 
-@stage("observe", "3", upstream=("ephemeris", "transfer", "scene"),
+@stage("observe", "4", upstream=("ephemeris", "transfer", "scene"),
        sections=("noise", "observations"), kinds=KIND)
 def planet_observe_stage(ctx, out):
     exp = ctx.exp
@@ -387,6 +391,8 @@ def planet_observe_stage(ctx, out):
     use = (row >= 0) & (band >= 0)
     y = np.full((n_bands, n_rows), np.nan)
     sig = np.full((n_bands, n_rows), np.nan)
+    valued = eph["phot_rel_sigma"][:] if exp.observations.simulate else eph["phot_flux"][:]
+    dropped = np.flatnonzero((row < 0) & (band >= 0) & np.isfinite(valued))
     if exp.observations.simulate:
         rel = eph["phot_rel_sigma"][:]
         use &= np.isfinite(rel)
@@ -404,7 +410,32 @@ def planet_observe_stage(ctx, out):
         sig[band[use], row[use]] = eph["phot_sigma"][:][use]
     out["y_obs"] = y
     out["sigma_obs"] = sig
-    n_rejected = int(np.sum((row < 0) & (band >= 0)))
+    line = np.full((n_bands, n_rows), -1, np.int64)
+    line[band[use], row[use]] = eph["phot_line"][:][use]
+    uniform = S._clean_signal(A, np.ones((1, A.shape[1])), None, tr["bin"][:])[0]
+    suspects = [f"{observations_path(exp).name}:{line[b, r]}: band {exp.scene.bands[b]}'s "
+                f"disk albedo {a:.3g} is {z:.1f} robust std from the band's median {m:.3g}"
+                for b, r, a, m, z in photometry.suspect_rows(y, sig, uniform)]
+    if suspects:
+        warnings.warn(f"{len(suspects)} measurement(s) far from the rest of their band (a "
+                      f"magnitude's sign or a flux's unit?), e.g. {suspects[0]}", stacklevel=2)
+    out.attrs["suspect_rows"] = json.dumps(suspects)
+    n_rejected = len(dropped)
+    if n_rejected:
+        # Which measurements the observability limits keep out, and why: real data taken
+        # low or in twilight are the user's to keep (by relaxing the limits).
+        where = eph["phot_instant"][:][dropped]
+        alt, sun = eph["target_alt_deg"][:][where], eph["sun_alt_deg"][:][where]
+        lines = eph["phot_line"][:][dropped]
+        path = observations_path(exp).name
+        listed = [f"{path}:{n}: {exp.target.body.capitalize()} at {a:.1f} deg, the Sun at "
+                  f"{u:.1f} deg" for n, a, u in zip(lines[:50], alt, sun, strict=False)]
+        lim = exp.resolved_observability()
+        warnings.warn(f"{n_rejected} measurement(s) outside the observability limits "
+                      f"(min_target_altitude_deg {lim.min_target_altitude_deg:g}, "
+                      f"max_sun_altitude_deg {lim.max_sun_altitude_deg:g}) are not used, e.g. "
+                      f"{listed[0]}; the observability section sets them", stacklevel=2)
+        out.attrs["rejected_rows"] = json.dumps(listed)
     per_band = {b: int(np.sum(np.isfinite(y[k]))) for k, b in enumerate(exp.scene.bands)}
     ok = np.isfinite(y)
     eff = {b: float(20 * np.log10(np.max(np.abs(y[k][ok[k]])) / np.sqrt(np.mean(sig[k][ok[k]]
@@ -636,7 +667,7 @@ def _tables(folder, runs):
     (folder / "runs.md").write_text("\n".join(md) + "\n")
 
 
-@stage("report", "11", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
+@stage("report", "12", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
                                  "reconstruct"), sections=("output",), kinds=KIND)
 def planet_report_stage(ctx, out):
     import time
@@ -714,6 +745,9 @@ def planet_report_stage(ctx, out):
         metrics["photometry"] = {**json.loads(eph.attrs["photometry"]),
                                  "n_rows_rejected_by_observability":
                                      int(ob.attrs["n_rows_rejected_by_observability"]),
+                                 "rejected_rows": json.loads(ob.attrs.get("rejected_rows",
+                                                                          "[]")),
+                                 "suspect_rows": json.loads(ob.attrs["suspect_rows"]),
                                  "n_per_band": json.loads(ob.attrs["n_per_band"]),
                                  "effective_psnr_db": json.loads(ob.attrs["effective_psnr_db"])}
     if n_real > 1:

@@ -90,6 +90,21 @@ BAD = [
         kind="planet", target={"body": "mars"}, observations={"file": "."},
         scene={"body": "mars", "brdf": {"model": "minnaert"}, "truth": {"uniform": 0.25}}),
      "observations.file: '.' is not a file"),
+    ("a site name a file cannot match", lambda d: d.update(
+        kind="planet", target={"body": "mars"}, observations={
+            "file": "nothere.csv", "sites": {"Pic du Midi": {"lat_deg": 42.9, "lon_deg": 0.1}}},
+        scene={"body": "mars", "brdf": {"model": "minnaert"}, "truth": {"uniform": 0.25}}),
+     "observations.sites: site name 'Pic du Midi' must be new and written in lower case"),
+    ("a site that exists already", lambda d: d.update(
+        kind="planet", target={"body": "mars"}, observations={
+            "file": "nothere.csv", "sites": {"boston": {"lat_deg": 42.9, "lon_deg": 0.1}}},
+        scene={"body": "mars", "brdf": {"model": "minnaert"}, "truth": {"uniform": 0.25}}),
+     "observations.sites: site name 'boston' must be new"),
+    ("a site at latitude 95", lambda d: d.update(
+        kind="planet", target={"body": "mars"}, observations={
+            "file": "nothere.csv", "sites": {"pic-du-midi": {"lat_deg": 95, "lon_deg": 0.1}}},
+        scene={"body": "mars", "brdf": {"model": "minnaert"}, "truth": {"uniform": 0.25}}),
+     "observations.sites.pic-du-midi.lat_deg: 95"),
     ("missing times file", lambda d: d.update(time={"times_file": "nothere.csv"}),
      "time.times_file: 'nothere.csv' does not exist"),
     ("realizations of a photometry file", lambda d: d.update(

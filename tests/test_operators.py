@@ -232,3 +232,21 @@ def test_cg_reproduces_cholesky_at_earth_year_size():
     assert np.max(np.abs(cg.mean - exact.mean) / exact.std) < 1e-3
     rel = cg.std / exact.std - 1
     assert rel.min() > -1e-8 and np.median(rel) < 0.02 and rel.max() < 0.05
+
+
+def test_cg_strengths_stay_where_its_preconditioner_is_stable():
+    """Below CG_MIN_STRENGTH the Woodbury preconditioner loses its definiteness to
+    rounding: a fixed strength there is refused naming the field, and the evidence search
+    at 120 dB (whose optimum lies lower) stops at that bound with the edge warning; the
+    mean is then the dense solve's at that strength."""
+    grid, A, y0, sigma = lambert_problem(psnr_db=120.0)
+    Q = gaussian_precision(*grid.differences())
+    sne = op.streamed_normal_equations(None, A, y0, sigma, rows_per_task=100)
+    with pytest.raises(ValueError, match=r"reconstruction.strength: 1e-09 is below 1e-06"):
+        op.gaussian_posterior_cg(sne, Q, 1e-9)
+    with pytest.warns(UserWarning, match=r"edge of the strength grid \(1e-06\)"):
+        cg = op.gaussian_posterior_cg(sne, Q, "auto")
+    assert cg.strength == pytest.approx(op.CG_MIN_STRENGTH)
+    dense = gaussian_posterior(accumulate(row_chunks(A), y0, sigma), Q, op.CG_MIN_STRENGTH,
+                               std=False)
+    assert np.allclose(cg.mean, dense.mean, rtol=1e-6, atol=0)

@@ -52,7 +52,15 @@ BAD_CASES = [  # (row, expected reason fragment)
     ("1850-01-01T00:00:00Z,le-houga,V,-1.35,,0.0098", "the whole years of the DE421"),
     ("1963-02-04T21:30:00Z,pic-du-midi,V,-1.35,,0.0098", "unknown observatory 'pic-du-midi'"),
     ("1963-02-04T21:30:00Z,le-houga,R,-1.35,,0.0098", "unknown band 'R'"),
-    ("1963-02-04T21:30:00Z,le-houga,B,,-2e-11,1e-13", "negative flux"),
+    ("1963-02-04T21:30:00Z,le-houga,B,,-2e-11,1e-13", "flux -2e-11 must be > 0"),
+    ("1963-02-04T21:30:00Z,le-houga,B,,0,1e-13", "flux 0 must be > 0"),
+    ("1963-02-04T21:31:00Z,le-houga,B,,1800,10", "flux 1800 is not below the Sun's at 1 AU"),
+    ("1963-02-04T21:32:00Z,le-houga,B,,2e-11,0.0098", "more than the value itself (relative "
+     "4.9e+08); it is in flux units (F / F_sun), not magnitudes"),
+    ("1963-02-04T21:33:00Z,le-houga,B,-1.35,,5", "more than the value itself (relative 4.61); "
+     "it is in magnitudes"),
+    ("1963-02-04,le-houga,V,-1.35,,0.0098", "utc '1963-02-04' has no time of day"),
+    ('1963-02-04T21:34:00Z,le-houga,V,"-1.35,,0.0098', "unreadable CSV: unexpected end of data"),
     ("1963-02-04T21:30:00Z,le-houga,U,-1.35,,0", "uncertainty 0 must be > 0"),
     ("1963-02-04T21:30:00Z,le-houga,730nm,-1.35,,-0.01", "uncertainty -0.01 must be > 0"),
     ("1963-02-04T21:30:00Z,le-houga,607nm,-1.35,,", "uncertainty is required"),
@@ -220,6 +228,56 @@ def test_lambert_disk_phase_function():
     assert P.disk_phase_function(np.degrees(a), "lambert") == pytest.approx(law, abs=1e-4)
 
 
+def test_times_may_use_lower_case_and_offsets(tmp_path):
+    """RFC 3339 allows 't' and 'z'; an offset is converted; a space may stand for 'T'."""
+    rows = ["utc,observatory,band,flux,uncertainty",
+            "1963-02-04t21:30:00z,le-houga,V,1e-10,1e-12",
+            "1963-02-04T23:30:00+02:00,le-houga,B,1e-10,1e-12",
+            "1963-02-04 21:30,le-houga,U,1e-10,1e-12"]
+    phot = P.read_photometry(write(tmp_path, rows), MARS_BANDS, strict=True)
+    assert len({t.isoformat() for t in phot.utc}) == 1
+    assert phot.utc[0].isoformat() == "1963-02-04T21:30:00+00:00"
+
+
+def test_sites_beyond_the_built_in_ones(tmp_path):
+    """An observatory the experiment names (observations.sites) is accepted, matched as
+    the built-in ones are; without it the row names the setting."""
+    rows = ["utc,observatory,band,flux,uncertainty",
+            "1963-02-04T21:30:00Z,Pic du Midi,V,1e-10,1e-12"]
+    path = write(tmp_path, rows)
+    assert list(P.read_photometry(path, MARS_BANDS, sites=("pic-du-midi",)).observatory) == [
+        "pic-du-midi"]
+    (line, why), = P.read_photometry(path, MARS_BANDS).problems
+    assert line == 2 and why.endswith("name others in observations.sites)")
+
+
+def test_a_file_that_is_not_utf8_is_refused_naming_the_line(tmp_path):
+    path = tmp_path / "phot.csv"
+    path.write_bytes("utc,observatory,band,magnitude,uncertainty,notes\n"
+                     "1963-02-04T21:30:00Z,le-houga,V,-1.35,0.0098,dégagé\n".encode("cp1252"))
+    with pytest.raises(P.PhotometryError, match=r"phot.csv:2: byte 0xe9 is not UTF-8: save"):
+        P.read_photometry(path, MARS_BANDS)
+
+
+def test_suspect_rows_by_hand():
+    """Ten rows of disk albedo 0.20 +- 0.01 (flux over the uniform planet's) and one of
+    0.41 (a magnitude's sign slip doubles a flux): only that one is suspect, unless its
+    own uncertainty makes it unremarkable.  The albedo is read against each row's
+    uniform-planet flux, so distance (the uniform flux) does not matter."""
+    uniform = np.linspace(1.0, 3.0, 11)
+    albedo = np.array([0.19, 0.21, 0.2, 0.2, 0.19, 0.21, 0.2, 0.41, 0.2, 0.21, 0.19])
+    flux = (albedo * uniform)[None]
+    sigma = 0.001 * flux
+    (b, r, a, med, z), = P.suspect_rows(flux, sigma, uniform)
+    assert (b, r) == (0, 7) and a == pytest.approx(0.41) and med == pytest.approx(0.2)
+    assert z == pytest.approx(0.21 / (1.4826 * 0.01))
+    sigma[0, 7] = 0.1 * flux[0, 7]  # 0.041 in albedo: 0.21 is 5.1 of those, still suspect
+    assert len(P.suspect_rows(flux, sigma, uniform)) == 1
+    sigma[0, 7] = 0.3 * flux[0, 7]
+    assert P.suspect_rows(flux, sigma, uniform) == []
+    assert P.suspect_rows(flux[:, :4], sigma[:, :4], uniform[:4]) == []  # too few to judge
+
+
 def test_band_names_match_exactly_before_ignoring_case(tmp_path):
     """RGB ``b`` and Johnson ``B`` in one experiment: each row keeps its own band."""
     rows = ["utc,observatory,band,flux,uncertainty"] + [
@@ -227,6 +285,9 @@ def test_band_names_match_exactly_before_ignoring_case(tmp_path):
         for m, b in enumerate(["b", "B", "v", "V"])]
     phot = P.read_photometry(write(tmp_path, rows), ["b", "B", "V"])
     assert list(phot.band) == ["b", "B", "V", "V"]
+    mag = ["utc,observatory,band,magnitude,uncertainty", "1963-02-04T21:30:00Z,le-houga,b,1,0.01"]
+    (_, why), = P.read_photometry(write(tmp_path, mag), ["b", "B", "V"]).problems
+    assert why.endswith("; Johnson B is written B)")
     with pytest.raises(P.PhotometryError, match=r"unknown band 'g' \(one of b, B, V\)"):
         P.read_photometry(write(tmp_path, rows[:1] + [rows[1].replace(",b,", ",g,")]),
                           ["b", "B", "V"], strict=True)

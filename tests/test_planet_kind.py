@@ -285,6 +285,34 @@ def test_photometry_file_through_the_kind(tmp_path, astropy_de421):
     assert np.isnan(y[1, 1])
 
 
+def test_own_sites_and_the_measurements_observability_leaves_out(tmp_path):
+    """An observatory named in observations.sites at Boston's coordinates sees Mars where
+    the built-in boston does; a measurement in Boston's daylight is listed with its line
+    and altitudes, and a daylight gap is not counted as a lost measurement."""
+    from moonshine.ephemeris import SITES
+
+    lat, lon, h = SITES["boston"]
+    rows = ["2010-01-30T05:00:00Z,boston,V,-1.21,0.01",            # line 2
+            "2010-01-30T05:00:00Z,My Boston,V,-1.21,0.01",         # line 3: the same place
+            "2010-01-30T17:00:00Z,boston,V,-1.21,0.01",            # line 4: daylight
+            "2010-01-30T17:00:00Z,boston,B,,0.01",                 # line 5: a daylight gap
+            "2010-01-30T05:00:00Z,boston,B,-0.1,0.01"]             # line 6
+    path = photometry_config(tmp_path, rows, sites={
+        "my-boston": {"lat_deg": lat, "lon_deg": lon, "elevation_m": h}})
+    with pytest.warns(UserWarning, match=r"1 measurement\(s\) outside the observability "
+                                         r"limits .* e.g. phot.csv:4: Mars at "):
+        files = run_to(path, tmp_path, until="observe")
+    with h5py.File(files["ephemeris"]) as eph, h5py.File(files["observe"]) as ob:
+        site, alt = eph["site"][:].astype(str), eph["target_alt_deg"][:]
+        assert sorted(site) == ["boston", "boston", "my-boston"]
+        assert alt[site == "my-boston"][0] == pytest.approx(alt[site == "boston"].max(),
+                                                            abs=1e-9)
+        assert ob.attrs["n_rows_rejected_by_observability"] == 1
+        (listed,) = json.loads(ob.attrs["rejected_rows"])
+    sun = float(listed.split("the Sun at ")[1].split(" deg")[0])
+    assert listed.startswith("phot.csv:4: Mars at ") and sun > 0
+
+
 def test_strict_photometry_refuses_the_file(tmp_path):
     from moonshine.photometry import PhotometryError
 

@@ -12,6 +12,7 @@ from moonshine.inference import (
     row_chunks,
     sparse_map,
 )
+from moonshine.inference.gaussian import ridge_of
 from moonshine.inference.sparse import MAX_BRACKET, MAX_ROOT_STEPS, search_steps
 from moonshine.metrics import psnr_db
 
@@ -192,3 +193,58 @@ def test_variance_matched_strength_gives_the_gaussian_variance():
         norm = 2 * quad(dens, 0, np.inf)[0]
         var = 2 * quad(lambda z, d=dens: z * z * d(z), 0, np.inf)[0] / norm
         assert var == pytest.approx(sigma**2 / (alpha * w), rel=1e-6)
+
+
+@pytest.mark.parametrize("rule", ["matched", "variance", "discrepancy"])
+def test_zero_data_give_the_zero_map(rule):
+    """All-zero data: the Gaussian warm start is 0, which no difference can be matched
+    to; every rule still gives a finite strength and the exact answer, x = 0."""
+    grid, A, _, _, sigma = grid_problem()
+    D, w = grid.differences()
+    ne = accumulate(row_chunks(A), np.zeros(A.shape[0]), sigma)
+    with pytest.warns(UserWarning):  # the evidence (and the discrepancy) at their edges
+        res = sparse_map(ne, D, w, "auto", auto_rule=rule)
+    assert np.isfinite(res.strength).all() and np.all(res.x == 0)
+
+
+def test_a_nearly_flat_warm_start_keeps_eps_at_its_level():
+    """A warm start flat to 1e-4 of its level (a strong prior) gets eps = 1e-3 of a
+    thousandth of its level, not of its range (weights eps^(p-2) would swamp A^T A)."""
+    grid, A, _, y, sigma = grid_problem()
+    D, w = grid.differences()
+    ne = accumulate(row_chunks(A), y, sigma)
+    g = gaussian_posterior(ne, gaussian_precision(D, w), 1e6, std=False)
+    assert np.ptp(g.mean) < 1e-4 * g.mean.max()
+    res = sparse_map(ne, D, w, 1e6, gaussian=g)
+    assert res.eps[0] == pytest.approx(1e-6 * np.abs(g.mean).max())
+    assert np.all(np.diff(res.objective[0]) <= 1e-12 * res.objective[0][0])
+    # The best constant map under ||y - A x||^2 / 2 + beta r ||x||^2 (the ridge), which so
+    # strong a prior all but reaches: c = s.y / (s.s + 2 beta r n), s = A 1.
+    s, r = A.sum(axis=1), ridge_of(gaussian_precision(D, w))
+    best = (s @ y) / (s @ s + 2.0 * res.beta[0] * r * grid.n_pix)
+    assert np.max(np.abs(res.x - best)) < 1e-4 * best
+
+
+def test_a_step_that_raises_the_objective_ends_the_run(monkeypatch):
+    """A majorizer cannot raise the objective; if rounding does, the run stops at the
+    map before, reports it as not converged, and says so."""
+    from moonshine.inference import sparse as S
+
+    grid, A, _, y, sigma = grid_problem()
+    D, w = grid.differences()
+    ne = accumulate(row_chunks(A), y, sigma)
+    step = S._BandIRLS.step
+    calls = []
+
+    def spoiled(self, x, beta):
+        calls.append(1)
+        out = step(self, x, beta)
+        return out + 0.5 if len(calls) == 3 else out
+
+    monkeypatch.setattr(S._BandIRLS, "step", spoiled)
+    with pytest.warns(UserWarning, match="band 0: the sparse objective rose at IRLS step 3"):
+        res = sparse_map(ne, D, w, 1e-3, tol=-1, max_iter=10)
+    assert res.iterations[0] == 2 and not res.converged[0] and len(res.objective[0]) == 3
+    ref = sparse_map(ne, D, w, 1e-3, tol=-1, max_iter=2)
+    monkeypatch.setattr(S._BandIRLS, "step", step)
+    assert np.array_equal(res.x, ref.x)

@@ -203,6 +203,19 @@ def test_a_fixed_strength_too_small_is_a_value_error_naming_the_field():
         solve(ne, grid, Reconstruction(prior="gaussian", strength=1e-30))
 
 
+@pytest.mark.parametrize("budget", [4.0, 1e-9])  # the direct and the matrix-free path
+def test_observations_that_see_no_pixel_are_a_value_error(budget):
+    from moonshine.config import Reconstruction
+    from moonshine.stages import _normal_equations, solve
+
+    grid = LatLonGrid(12, 6)
+    ne = _normal_equations(np.zeros((5, grid.n_pix)), np.ones((1, 5)), np.ones(1),
+                           budget_gb=budget)
+    for strength in ("auto", 0.01):
+        with pytest.raises(ValueError, match="the observations see no pixel of the map"):
+            solve(ne, grid, Reconstruction(strength=strength, memory_budget_gb=budget))
+
+
 def test_fits_maps_place_each_pixel_at_its_longitude_and_latitude(tmp_path):
     """The FITS cubes' CAR WCS, read by astropy.wcs, puts every pixel centre at the
     grid's own longitude and latitude (a map that stores them as values)."""

@@ -79,6 +79,7 @@ import scipy.sparse as sp
 
 from ..executor import LocalExecutor, default_task_rows
 from .gaussian import (
+    AUTO_STRENGTHS,
     DEFAULT_RIDGE,
     GaussianPosterior,
     NormalEquations,
@@ -734,6 +735,13 @@ def _ridged(Q, ridge):
     return (Q + r * sp.eye(Q.shape[0], format="csr")).tocsr(), r
 
 
+#: Smallest strength of the matrix-free Gaussian solve (fixed, or the low end of the
+#: evidence search; the dense path's grid reaches 1e-8).  Below it the Woodbury form of
+#: the preconditioner loses its positive definiteness to rounding (alpha Q' tiny beside
+#: the Nystrom part: CG breaks down at 1e-9, and at 1e-8 on 120 dB data).
+CG_MIN_STRENGTH = 1e-6
+
+
 def gaussian_posterior_cg(ne, Q, strength="auto", *, ridge=DEFAULT_RIDGE, std=True,
                           rank=DEFAULT_RANK, rtol=DEFAULT_RTOL, maxiter=DEFAULT_MAXITER,
                           probe_distance=DEFAULT_PROBE_DISTANCE, probe_rtol=1e-6, seed=0,
@@ -785,23 +793,32 @@ def gaussian_posterior_cg(ne, Q, strength="auto", *, ridge=DEFAULT_RIDGE, std=Tr
             gamma = n - alpha * float(np.sum(V * (Qp @ T)))  # probed tr(Q' M^-1)
             energy = float(np.sum(np.einsum("ib,ib->b", means, Qp @ means) / ne.sigma**2))
             history.append((alpha / scale, gamma))
-            return np.log(nb * max(gamma, 1e-12) / energy) - t
+            with np.errstate(divide="ignore"):  # zero data: no energy, alpha to its bound
+                return np.log(nb * max(gamma, 1e-12) / np.float64(energy)) - t
 
+        lo, hi = (np.log(v * scale) for v in (CG_MIN_STRENGTH, AUTO_STRENGTHS[-1]))
         t0 = np.log(strength0 * scale)
         f0 = step(t0)
-        t1 = t0 + f0  # a MacKay fixed-point step, then secant steps
+        t1 = float(np.clip(t0 + f0, lo, hi))  # a MacKay fixed-point step, then secant steps
         for _ in range(max_alpha_iter):
             f1 = step(t1)
             dt = -f1 * (t1 - t0) / (f1 - f0) if f1 != f0 else f1
             dt = float(np.clip(dt, -3.0, 3.0))
-            t0, f0, t1 = t1, f1, t1 + dt
-            if abs(dt) < alpha_tol:
+            t0, f0, t1 = t1, f1, float(np.clip(t1 + dt, lo, hi))
+            if abs(t1 - t0) < alpha_tol:
                 break
         else:
             warnings.warn("evidence fixed point did not converge", stacklevel=2)
+        if t1 in (lo, hi):
+            warnings.warn("evidence maximum at the edge of the strength grid "
+                          f"({np.exp(t1) / scale:.3g})", stacklevel=2)
         alpha = float(np.exp(t1))
         X0 = X[:, :nb]
     else:
+        if float(strength) < CG_MIN_STRENGTH:
+            raise ValueError(f"reconstruction.strength: {float(strength):g} is below "
+                             f"{CG_MIN_STRENGTH:g}, the smallest the matrix-free solver "
+                             "(grids too large for the normal matrix) keeps stable")
         alpha, X0 = float(strength) * scale, None
     X, prec, info = solve(alpha, ne.Aty, X0, rtol)
     x_std = None

@@ -20,8 +20,10 @@ pixels' block, the unseen ones (zero columns of ``A``) eliminated exactly
 The weights depend on the band's own map, so bands are solved one after the other
 (the objective separates over bands).
 
-``eps`` default: ``1e-3`` times the peak-to-peak range of the band's warm start
-(differences much smaller than that are treated as quadratic).
+``eps`` default: ``1e-3`` times the peak-to-peak range of the band's warm start, or
+of a thousandth of its largest value if the range is smaller (differences much smaller
+than that are treated as quadratic).  A step that raises the objective (which a
+majorizer cannot, so only rounding can) ends the run at the previous map, with a warning.
 
 ``strength='auto'``: Morozov's discrepancy principle (Morozov 1966; Hansen 2010,
 "Discrete Inverse Problems", Sec. 5.2), per band: the ``beta`` whose MAP leaves a
@@ -58,6 +60,9 @@ DEFAULT_EPS_REL = 1e-3
 DEFAULT_SEARCH_ITER = 10  # IRLS steps per trial strength of the discrepancy search
 MAX_BRACKET = 8  # x4 steps in beta while bracketing the discrepancy root
 MAX_ROOT_STEPS = 20  # brentq iterations; xtol 0.1 over a log(4)-wide bracket needs < 10
+#: Relative rise of the objective in one IRLS step taken as a numerical failure (the
+#: recorded values share a rounding offset of about 1e-16 of y^T y, far below this).
+RISE_TOL = 1e-9
 
 
 @dataclass
@@ -187,9 +192,19 @@ class _BandIRLS:
         tick = progress or (lambda n=1: None)
         J = [self.objective(x, beta)]
         for k in range(1, max_iter + 1):
-            x = self.step(x, beta)
-            J.append(self.objective(x, beta))
+            x_new = self.step(x, beta)
+            J_new = self.objective(x_new, beta)
             tick(1)
+            if J_new - J[-1] > RISE_TOL * abs(J[-1]):
+                # A majorizer never lets J rise: rounding has swamped the step (the
+                # weights |z|^(p-2) at tiny eps, a huge strength).  Keep the last good map.
+                warnings.warn(f"band {self.b}: the sparse objective rose at IRLS step {k} "
+                              f"(beta {beta:.3g}, eps {self.eps:.3g}: ill-conditioned "
+                              "weights); the map is the previous step's", stacklevel=3)
+                tick(max_iter - k)
+                return x, np.array(J), k - 1, False
+            x = x_new
+            J.append(J_new)
             if J[-2] - J[-1] <= tol * abs(J[-1]):  # tol < 0: run max_iter steps
                 tick(max_iter - k)
                 return x, np.array(J), k, True
@@ -257,7 +272,7 @@ def sparse_map(ne, D, w, strength="auto", *, p=DEFAULT_EXPONENT, eps=None,
     to the evidence-optimal Gaussian prior at its solution, :func:`matched_strength`)
     or ``'variance'`` (the same variance per difference as that Gaussian prior,
     :func:`variance_matched_strength`); ``eps``: absolute
-    smoothing (map units) or None for ``eps_rel * ptp(warm start)`` per band;
+    smoothing (map units) or None for ``eps_rel * ptp(warm start)`` per band (module docstring);
     ``gaussian``: a precomputed :class:`GaussianPosterior` used as warm start
     (else computed with ``gaussian_strength``); ``tol``: stop when the objective
     decreases by less than ``tol * |J|`` in one iteration (``tol < 0``: always run
@@ -283,8 +298,10 @@ def band_maps(ne, D, w, Q, strength, p, eps, eps_rel, gaussian, tol, max_iter, s
     :class:`SparseMAP` fields (without ``gaussian``) and the iterations (``irls``)."""
     x0 = gaussian.mean
     if eps is None:
-        ptp = np.ptp(x0, axis=1)
-        eps = eps_rel * np.where(ptp > 0, ptp, np.maximum(np.max(np.abs(x0), axis=1), 1.0))
+        # The warm start's range, or a thousandth of its level when it is nearly flat (a
+        # strong prior): an eps near 0 would make the weights eps^(p-2) swamp A^T A.
+        spread = np.maximum(np.ptp(x0, axis=1), 1e-3 * np.max(np.abs(x0), axis=1))
+        eps = eps_rel * np.where(spread > 0, spread, 1.0)
     eps = np.broadcast_to(np.asarray(eps, float), (ne.n_bands,)).copy()
     scale = strength_scale(ne, Q)
     auto = isinstance(strength, str)
@@ -302,7 +319,10 @@ def band_maps(ne, D, w, Q, strength, p, eps, eps_rel, gaussian, tol, max_iter, s
         elif auto_rule == "variance":
             beta = variance_matched_strength(w, gaussian.alpha, ne.sigma[b], p)
         else:
-            beta = matched_strength(D, w, x0[b], gaussian.alpha, p, eps[b])
+            with np.errstate(invalid="ignore", divide="ignore"):
+                beta = matched_strength(D, w, x0[b], gaussian.alpha, p, eps[b])
+            if not np.isfinite(beta):  # a flat warm start (zero data) has nothing to match
+                beta = variance_matched_strength(w, gaussian.alpha, ne.sigma[b], p)
             if auto_rule == "discrepancy":
                 found, history, start = discrepancy_beta(irls, x0[b], beta, ne.n_obs,
                                                          search_iter, progress=progress)
