@@ -370,7 +370,8 @@ def validate(config):
     _one_line_warnings()
     try:
         check_inputs(exp)
-        check_replaceable(results_dir(exp), exp.name, config=exp._path)  # as `run` will
+        # As `run` will, but for the overlap with a cache folder (validate is given none).
+        check_replaceable(results_dir(exp), exp.name, config=exp._path)
     except ValueError as e:
         _fail(str(e))
     click.echo(f"{config}: valid {exp.kind} experiment '{exp.name}'; stages: "

@@ -949,6 +949,18 @@ class Experiment(Strict):
                     f"{n_pix} pixels, over reconstruction.memory_budget_gb "
                     f"{rec.memory_budget_gb:g}; use sigma_t: from-clouds without "
                     f"persistence_days, a coarser grid or a larger budget")
+        if self.kind in ("earthshine", "rim") and not isinstance(rec.strength, str):
+            from .inference.operators import CG_MIN_STRENGTH, solver_path
+
+            n_pix = self.grid.build().n_pix
+            if (float(rec.strength) < CG_MIN_STRENGTH
+                    and solver_path(n_pix, rec.memory_budget_gb * 1e9) != "normal"):
+                raise ValueError(
+                    f"reconstruction.strength: {float(rec.strength):g} is below "
+                    f"{CG_MIN_STRENGTH:g}, the smallest the matrix-free solver keeps stable "
+                    f"(its {n_pix} pixels exceed reconstruction.memory_budget_gb "
+                    f"{rec.memory_budget_gb:g} for the normal matrix); use auto, a larger "
+                    "strength or a larger budget")
         return self
 
     @property

@@ -156,6 +156,8 @@ def read_image(path):
                 a = np.asarray(im.convert("L"), dtype=np.float64) / 255.0
             else:
                 a = np.asarray(im.convert("RGB"), dtype=np.float64) / 255.0
+    except Image.DecompressionBombError as err:
+        raise DataError(f"image {path} is too large to read: {err}; downsample it") from None
     except (UnidentifiedImageError, OSError, ValueError) as err:
         raise DataError(f"cannot read image {path}: {err}") from None
     if a.ndim == 2:
@@ -447,6 +449,28 @@ def read_h5_map(path, grid, bands=("gray",)):
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
 H5_SUFFIXES = (".h5", ".hdf5", ".he5")
+
+
+def check_map_file(path, grid, bands=("gray",)):
+    """Refuse a map file :func:`file_map` could not read (``DataError``), cheaply: an
+    image's header and chunks are checked without decoding its pixels (Pillow's
+    ``verify``), an HDF5 map is read (it holds only the grid's values)."""
+    from PIL import Image, UnidentifiedImageError
+
+    path = Path(path)
+    if path.suffix.lower() not in IMAGE_SUFFIXES:
+        file_map(path, grid, bands)
+        return
+    if not path.is_file():
+        raise DataError(f"image file not found: {path}")
+    _color_bands(np.zeros((1, 1, 1)), list(bands))
+    try:
+        with Image.open(path) as im:
+            im.verify()
+    except Image.DecompressionBombError as err:
+        raise DataError(f"image {path} is too large to read: {err}; downsample it") from None
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as err:
+        raise DataError(f"cannot read image {path}: {err}") from None
 
 
 def file_map(path, grid, bands=("gray",)):

@@ -57,6 +57,7 @@ law is a V-band fit; it is applied to every band alike (an assumption: Mars's ph
 coefficient depends somewhat on wavelength).
 """
 
+import codecs
 import csv
 import math
 import re
@@ -268,9 +269,8 @@ def _check_row(rec, bands, sites):
         return None, (f"uncertainty {unc:g} is below {MIN_RELATIVE_UNCERTAINTY:g} of the "
                       "value (1 ppm): more precise than photometry, and than the solver "
                       "can use")
-    if rel > MAX_RELATIVE_UNCERTAINTY:
-        unit = "magnitudes" if mag is not None or "magnitude" in rec and flux is None else \
-            "flux units (F / F_sun), not magnitudes"
+    if has_value and rel > MAX_RELATIVE_UNCERTAINTY:
+        unit = "magnitudes" if mag is not None else "flux units (F / F_sun), not magnitudes"
         return None, (f"uncertainty {unc:g} is more than the value itself (relative "
                       f"{rel:.3g}); it is in {unit}")
     return (when, site, band, f, sigma, rel), None
@@ -293,8 +293,10 @@ def read_photometry(path, bands, strict=False, span=None, sites=()):
         raise PhotometryError(f"{path}: no such photometry file") from None
     except OSError as e:
         raise PhotometryError(f"{path}: cannot read: {e}") from None
+    if raw_bytes.startswith(codecs.BOM_UTF8):  # a spreadsheet's byte-order mark
+        raw_bytes = raw_bytes[len(codecs.BOM_UTF8):]
     try:
-        text = raw_bytes.decode("utf-8-sig")  # a spreadsheet's byte-order mark too
+        text = raw_bytes.decode("utf-8")
     except UnicodeDecodeError as e:
         line = raw_bytes[:e.start].count(b"\n") + 1
         raise PhotometryError(f"{path}:{line}: byte {raw_bytes[e.start]:#04x} is not UTF-8: "
@@ -375,7 +377,8 @@ def suspect_rows(flux, sigma, uniform):
     moves by tens of percent; a slip in a magnitude's sign or a flux's unit moves it by a
     factor of 2 or more.  A row is suspect when that albedo is more than
     :data:`SUSPECT_Z` robust standard deviations from its band's median and more than
-    ``SUSPECT_Z`` of its own uncertainties (bands with fewer than 5 values are skipped).
+    ``SUSPECT_Z`` of its own uncertainties (bands with fewer than 5 values, or whose
+    values mostly coincide, are skipped).
     """
     out = []
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -389,7 +392,9 @@ def suspect_rows(flux, sigma, uniform):
         spread = 1.4826 * np.median(np.abs(a - med))
         dev = np.abs(a - med)
         far = (dev > SUSPECT_Z * spread) & (dev > SUSPECT_Z * err[b, rows])
-        out += [(b, int(r), float(v), float(med), float(d / spread) if spread > 0 else np.inf)
+        if spread == 0:  # most rows agree exactly (a simulation without noise)
+            continue
+        out += [(b, int(r), float(v), float(med), float(d / spread))
                 for r, v, d in zip(rows[far], a[far], dev[far], strict=True)]
     return out
 

@@ -193,18 +193,18 @@ def report_status(exp, key):
 def check_inputs(exp):
     """Refuse a bad input file before any stage runs, cached or not (``ValueError``): the
     planet kind's photometry file is read whole, its skipped rows reported once; a truth
-    image or HDF5 map is read onto the grid (the config named, and the field)."""
+    image's header and chunks are checked, an HDF5 map read (the config and field named)."""
     if exp.kind == "planet" and exp.observations is not None:
         from .stages_planet import load_observations
 
         load_observations(exp)
     if exp.kind != "sculpture" and exp.scene.truth.file is not None:
-        from .datasets import DataError
-        from .scene import truth_map
+        from .datasets import DataError, check_map_file
+        from .scene import truth_path
 
         try:
-            truth_map(exp.scene.truth, exp.grid.build(), exp.scene.bands, exp.scene.body,
-                      exp._base_dir)
+            check_map_file(truth_path(exp.scene.truth.file, exp._base_dir), exp.grid.build(),
+                           exp.scene.bands)
         except DataError as e:
             raise ValueError(f"{exp._path}: scene.truth.file: {e}") from None
 

@@ -33,6 +33,12 @@ def band_names(body):
     return MARS_BANDS + COLOR_BANDS if body == "mars" else COLOR_BANDS
 
 
+def truth_path(name, base_dir=None):
+    """A truth file's path: relative names are from ``base_dir`` (the config's folder)."""
+    path = Path(name)
+    return path if path.is_absolute() or base_dir is None else Path(base_dir) / path
+
+
 def truth_map(source, grid, bands=("gray",), body="earth", base_dir=None):
     """Ground-truth albedo ``(n_bands, n_pix)`` on ``grid``.
 
@@ -68,10 +74,7 @@ def truth_map(source, grid, bands=("gray",), body="earth", base_dir=None):
             raise DataError(f"scene.truth.uniform must be an albedo >= 0, got {value!r}")
         return np.full((len(bands), grid.n_pix), a)
     if kind == "file":
-        path = Path(value)
-        if not path.is_absolute() and base_dir is not None:
-            path = Path(base_dir) / path
-        return datasets.file_map(path, grid, bands)
+        return datasets.file_map(truth_path(value, base_dir), grid, bands)
     raise DataError(f"scene.truth: unknown key {kind!r}; use source, uniform or file")
 
 

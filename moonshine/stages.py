@@ -572,7 +572,7 @@ def level_covariances(exp, grid, tr, y_levels, sigma_levels, pool, executor):
     return covs, infos
 
 
-@stage("reconstruct", "7", upstream=("transfer", "observe"),
+@stage("reconstruct", "8", upstream=("transfer", "observe"),
        sections=("reconstruction", "grid"))
 def reconstruct_stage(ctx, out):
     exp = ctx.exp
@@ -1103,7 +1103,7 @@ def publish(final, build, experiment, entries=RESULT_ENTRIES):
 
 # --- sculpture ----------------------------------------------------------------------
 
-@stage("sculpture", "5", sections=("sculpture", "noise"))
+@stage("sculpture", "6", sections=("sculpture", "noise"))
 def sculpture_stage(ctx, out):
     """Sec. 2 / Fig. 1: transfer spectra and reconstructions of synthetic scenes."""
     from .sculpture_analysis import run as run_sculpture

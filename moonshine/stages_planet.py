@@ -174,7 +174,7 @@ def planet_ephemeris_stage(ctx, out):
     for k, v in arrays.items():
         out[k] = v
     out["utc"] = np.array([u.strftime("%Y-%m-%dT%H:%M:%SZ") for u, _ in instants], dtype="S20")
-    out["site"] = np.array([s for _, s in instants], dtype="S16")
+    out["site"] = np.array([s for _, s in instants], dtype=bytes)  # as long as the longest name
     bands = list(exp.scene.bands)
     band_index = np.array([bands.index(b) if b in bands else -1 for b in phot.band], np.int64)
     out["phot_instant"] = np.array([where[k] for k in zip(phot.utc, phot.observatory,
@@ -278,7 +278,7 @@ def _write_rows(ctx, out, eph, idx, grid, factor):
     return s_bf, o_bf, coverage
 
 
-@stage("transfer", "3", upstream=("ephemeris", "observability"),
+@stage("transfer", "4", upstream=("ephemeris", "observability"),
        sections=("grid", "target", "scene.brdf", "noise.realizations"), kinds=KIND)
 def planet_transfer_stage(ctx, out):
     exp = ctx.exp
@@ -305,6 +305,7 @@ def planet_transfer_stage(ctx, out):
     out["phase_factor"] = factor
     out["time_index"] = idx
     out["plausible_index"] = union  # row -> position in the list of plausible times
+    out["plausible_instants"] = plausible  # the ephemeris instants observability keeps
     out["bin"] = obs["bin"][:][idx]
     out["coverage"] = coverage
     rows = [np.searchsorted(union, c) for c in chosen]
@@ -388,14 +389,15 @@ def planet_observe_stage(ctx, out):
     row_of_time = {int(t): r for r, t in enumerate(tr["time_index"][:])}
     inst, band = eph["phot_instant"][:], eph["phot_band"][:]
     row = np.array([row_of_time.get(int(i), -1) for i in inst], np.int64)
-    use = (row >= 0) & (band >= 0)
+    rel, f, lines = eph["phot_rel_sigma"][:], eph["phot_flux"][:], eph["phot_line"][:]
+    measured = (band >= 0) & np.isfinite(rel if exp.observations.simulate else f)
+    use = (row >= 0) & measured
+    plausible = np.isin(inst, tr["plausible_instants"][:])
+    dropped = np.flatnonzero(measured & ~plausible)
+    n_unsampled = int(np.sum(measured & plausible & (row < 0)))  # left out by target.sampling
     y = np.full((n_bands, n_rows), np.nan)
     sig = np.full((n_bands, n_rows), np.nan)
-    valued = eph["phot_rel_sigma"][:] if exp.observations.simulate else eph["phot_flux"][:]
-    dropped = np.flatnonzero((row < 0) & (band >= 0) & np.isfinite(valued))
     if exp.observations.simulate:
-        rel = eph["phot_rel_sigma"][:]
-        use &= np.isfinite(rel)
         clean = y_clean[band[use], row[use]]
         noisy = clean * (1.0 + rel[use] * np.random.default_rng(exp.noise.seed)
                          .standard_normal(clean.shape))
@@ -404,37 +406,32 @@ def planet_observe_stage(ctx, out):
         # proportional to the clean signal would hand the inversion the clean signal).
         sig[band[use], row[use]] = rel[use] * np.abs(noisy)
     else:
-        f = eph["phot_flux"][:]
-        use &= np.isfinite(f)
         y[band[use], row[use]] = f[use]
         sig[band[use], row[use]] = eph["phot_sigma"][:][use]
     out["y_obs"] = y
     out["sigma_obs"] = sig
     line = np.full((n_bands, n_rows), -1, np.int64)
-    line[band[use], row[use]] = eph["phot_line"][:][use]
-    uniform = S._clean_signal(A, np.ones((1, A.shape[1])), None, tr["bin"][:])[0]
+    line[band[use], row[use]] = lines[use]
     suspects = [f"{observations_path(exp).name}:{line[b, r]}: band {exp.scene.bands[b]}'s "
                 f"disk albedo {a:.3g} is {z:.1f} robust std from the band's median {m:.3g}"
-                for b, r, a, m, z in photometry.suspect_rows(y, sig, uniform)]
+                for b, r, a, m, z in photometry.suspect_rows(y, sig, S.row_sums(A))]
     if suspects:
         warnings.warn(f"{len(suspects)} measurement(s) far from the rest of their band (a "
                       f"magnitude's sign or a flux's unit?), e.g. {suspects[0]}", stacklevel=2)
-    out.attrs["suspect_rows"] = json.dumps(suspects)
+    out.attrs["suspect_rows"] = json.dumps(suspects[:50])
+    out.attrs["n_suspect"] = len(suspects)
     n_rejected = len(dropped)
     if n_rejected:
         # Which measurements the observability limits keep out, and why: real data taken
         # low or in twilight are the user's to keep (by relaxing the limits).
-        where = eph["phot_instant"][:][dropped]
+        where = inst[dropped[:50]]
         alt, sun = eph["target_alt_deg"][:][where], eph["sun_alt_deg"][:][where]
-        lines = eph["phot_line"][:][dropped]
         path = observations_path(exp).name
         listed = [f"{path}:{n}: {exp.target.body.capitalize()} at {a:.1f} deg, the Sun at "
-                  f"{u:.1f} deg" for n, a, u in zip(lines[:50], alt, sun, strict=False)]
-        lim = exp.resolved_observability()
-        warnings.warn(f"{n_rejected} measurement(s) outside the observability limits "
-                      f"(min_target_altitude_deg {lim.min_target_altitude_deg:g}, "
-                      f"max_sun_altitude_deg {lim.max_sun_altitude_deg:g}) are not used, e.g. "
-                      f"{listed[0]}; the observability section sets them", stacklevel=2)
+                  f"{u:.1f} deg" for n, a, u in zip(lines[dropped[:50]], alt, sun, strict=True)]
+        warnings.warn(f"{n_rejected} measurement(s) outside the observability limits are "
+                      f"not used, e.g. {listed[0]}; the observability section sets the limits",
+                      stacklevel=2)
         out.attrs["rejected_rows"] = json.dumps(listed)
     per_band = {b: int(np.sum(np.isfinite(y[k]))) for k, b in enumerate(exp.scene.bands)}
     ok = np.isfinite(y)
@@ -446,6 +443,7 @@ def planet_observe_stage(ctx, out):
     out.attrs["n_per_band"] = json.dumps(per_band)
     out.attrs["effective_psnr_db"] = json.dumps(eff)
     out.attrs["n_rows_rejected_by_observability"] = n_rejected
+    out.attrs["n_rows_not_sampled"] = n_unsampled
     out.attrs["summary"] = (f"{int(ok.sum())} measurements at {n_rows} times ({out.attrs['mode']}"
                             f"), {n_rejected} outside the observability limits; effective "
                             f"PSNR {min(eff.values(), default=float('nan')):.1f}.."
@@ -521,7 +519,7 @@ def write_runs(out, x_hat, x_std, n_used, runs, diags):
     out.attrs["diagnostics"] = json.dumps(S._json_safe(diags))
 
 
-@stage("reconstruct", "4", upstream=("transfer", "observe"),
+@stage("reconstruct", "5", upstream=("transfer", "observe"),
        sections=("reconstruction", "grid"), kinds=KIND)
 def planet_reconstruct_stage(ctx, out):
     exp = ctx.exp
@@ -747,6 +745,8 @@ def planet_report_stage(ctx, out):
                                      int(ob.attrs["n_rows_rejected_by_observability"]),
                                  "rejected_rows": json.loads(ob.attrs.get("rejected_rows",
                                                                           "[]")),
+                                 "n_rows_not_sampled": int(ob.attrs["n_rows_not_sampled"]),
+                                 "n_suspect": int(ob.attrs["n_suspect"]),
                                  "suspect_rows": json.loads(ob.attrs["suspect_rows"]),
                                  "n_per_band": json.loads(ob.attrs["n_per_band"]),
                                  "effective_psnr_db": json.loads(ob.attrs["effective_psnr_db"])}

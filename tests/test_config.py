@@ -47,6 +47,15 @@ def _with(path, edit):
     return data
 
 
+def _mars_file(observations=None, **more):
+    """An edit making GOOD a Mars experiment fitting a photometry file."""
+    return lambda d: d.update(
+        kind="planet", target={"body": "mars"},
+        observations={"file": "nothere.csv", **(observations or {})},
+        scene={"body": "mars", "brdf": {"model": "minnaert"}, "truth": {"uniform": 0.25}},
+        **more)
+
+
 BAD = [
     ("unknown key", lambda d: d.update(colour="red"), "colour"),
     ("wrong type", lambda d: d["grid"].update(n_lon="many"), "grid.n_lon"),
@@ -82,35 +91,25 @@ BAD = [
     # Input files are looked for before the run, relative to the config file's folder.
     ("missing truth file", lambda d: d.update(scene={"truth": {"file": "nothere.png"}}),
      "scene.truth.file: 'nothere.png' does not exist"),
-    ("missing photometry file", lambda d: d.update(
-        kind="planet", target={"body": "mars"}, observations={"file": "nothere.csv"},
-        scene={"body": "mars", "brdf": {"model": "minnaert"}, "truth": {"uniform": 0.25}}),
+    ("missing photometry file", _mars_file(),
      "observations.file: 'nothere.csv' does not exist"),
-    ("photometry file is a folder", lambda d: d.update(
-        kind="planet", target={"body": "mars"}, observations={"file": "."},
-        scene={"body": "mars", "brdf": {"model": "minnaert"}, "truth": {"uniform": 0.25}}),
+    ("photometry file is a folder", _mars_file({"file": "."}),
      "observations.file: '.' is not a file"),
-    ("a site name a file cannot match", lambda d: d.update(
-        kind="planet", target={"body": "mars"}, observations={
-            "file": "nothere.csv", "sites": {"Pic du Midi": {"lat_deg": 42.9, "lon_deg": 0.1}}},
-        scene={"body": "mars", "brdf": {"model": "minnaert"}, "truth": {"uniform": 0.25}}),
+    ("a site name a file cannot match",
+     _mars_file({"sites": {"Pic du Midi": {"lat_deg": 42.9, "lon_deg": 0.1}}}),
      "observations.sites: site name 'Pic du Midi' must be new and written in lower case"),
-    ("a site that exists already", lambda d: d.update(
-        kind="planet", target={"body": "mars"}, observations={
-            "file": "nothere.csv", "sites": {"boston": {"lat_deg": 42.9, "lon_deg": 0.1}}},
-        scene={"body": "mars", "brdf": {"model": "minnaert"}, "truth": {"uniform": 0.25}}),
+    ("a site that exists already",
+     _mars_file({"sites": {"boston": {"lat_deg": 42.9, "lon_deg": 0.1}}}),
      "observations.sites: site name 'boston' must be new"),
-    ("a site at latitude 95", lambda d: d.update(
-        kind="planet", target={"body": "mars"}, observations={
-            "file": "nothere.csv", "sites": {"pic-du-midi": {"lat_deg": 95, "lon_deg": 0.1}}},
-        scene={"body": "mars", "brdf": {"model": "minnaert"}, "truth": {"uniform": 0.25}}),
+    ("a site at latitude 95",
+     _mars_file({"sites": {"pic-du-midi": {"lat_deg": 95, "lon_deg": 0.1}}}),
      "observations.sites.pic-du-midi.lat_deg: 95"),
+    ("a strength the matrix-free solver cannot keep", lambda d: d.update(
+        reconstruction={"strength": 1e-9, "memory_budget_gb": 1e-6}),
+     "reconstruction.strength: 1e-09 is below 1e-06, the smallest the matrix-free solver"),
     ("missing times file", lambda d: d.update(time={"times_file": "nothere.csv"}),
      "time.times_file: 'nothere.csv' does not exist"),
-    ("realizations of a photometry file", lambda d: d.update(
-        kind="planet", target={"body": "mars"}, observations={"file": "nothere.csv"},
-        noise={"realizations": 2},
-        scene={"body": "mars", "brdf": {"model": "minnaert"}, "truth": {"uniform": 0.25}}),
+    ("realizations of a photometry file", _mars_file(noise={"realizations": 2}),
      "does not apply to observations.file"),
     # Booleans and quoted numbers are not numbers (pydantic alone would read true as 1).
     ("boolean n_lon", lambda d: d["grid"].update(n_lon=True),
@@ -145,10 +144,7 @@ BAD = [
             "body": "mars", "brdf": {"model": "minnaert"}, "truth": {"uniform": 0.25},
             "clouds": {}}), "scene.clouds (nightly clouds over a campaign) is for kind: "
      "earthshine"),
-    ("photometry file at one instant", lambda d: d.update(
-        kind="planet", target={"body": "mars"}, observations={"file": "nothere.csv"},
-        time={"at": "2010-02-20T00:00:00Z"},
-        scene={"body": "mars", "brdf": {"model": "minnaert"}, "truth": {"uniform": 0.25}}),
+    ("photometry file at one instant", _mars_file(time={"at": "2010-02-20T00:00:00Z"}),
      "with observations.file, give time: {start, stop, step}"),
     ("earthshine of Mars", lambda d: d.update(scene={"body": "mars"}),
      "scene.body mars: the earthshine kind images the Earth"),

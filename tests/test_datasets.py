@@ -285,3 +285,22 @@ def test_missing_and_unreadable_files(tmp_path):
     with pytest.raises(D.DataError, match="unknown type"):
         D.file_map(tmp_path / "map.txt", grid)
     assert issubclass(D.DataError, ValueError)
+
+
+def test_an_image_too_large_for_pillow_is_a_data_error(tmp_path, monkeypatch):
+    """Pillow refuses images above twice its MAX_IMAGE_PIXELS (179 Mpx by default; a
+    21600 x 10800 Blue Marble exceeds it): a one-line DataError from both the full read
+    and the check before the stages, saying to downsample."""
+    from PIL import Image
+
+    path = tmp_path / "big.png"
+    Image.new("L", (64, 32), 128).save(path)
+    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 100)  # 2048 pixels > 2 x 100
+    for read in (D.read_image, lambda p: D.check_map_file(p, LatLonGrid(12, 6))):
+        with pytest.raises(D.DataError, match=r"big.png is too large to read: .*downsample"):
+            read(path)
+    monkeypatch.undo()
+    D.check_map_file(path, LatLonGrid(12, 6))
+    with pytest.raises(D.DataError, match=r"cannot read image .*trunc.png"):
+        (tmp_path / "trunc.png").write_bytes(path.read_bytes()[:60])
+        D.check_map_file(tmp_path / "trunc.png", LatLonGrid(12, 6))

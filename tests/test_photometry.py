@@ -259,6 +259,14 @@ def test_a_file_that_is_not_utf8_is_refused_naming_the_line(tmp_path):
         P.read_photometry(path, MARS_BANDS)
 
 
+def test_a_byte_order_mark_does_not_shift_the_bad_byte(tmp_path):
+    path = tmp_path / "phot.csv"
+    path.write_bytes(b"\xef\xbb\xbfutc,observatory,band,magnitude,uncertainty\n"
+                     b"1963-02-04T21:30:00Z,le-houga,V,-1.35,0.0098\n\xe9,,,\n")
+    with pytest.raises(P.PhotometryError, match=r"phot.csv:3: byte 0xe9 is not UTF-8"):
+        P.read_photometry(path, MARS_BANDS)
+
+
 def test_suspect_rows_by_hand():
     """Ten rows of disk albedo 0.20 +- 0.01 (flux over the uniform planet's) and one of
     0.41 (a magnitude's sign slip doubles a flux): only that one is suspect, unless its

@@ -313,6 +313,39 @@ def test_own_sites_and_the_measurements_observability_leaves_out(tmp_path):
     assert listed.startswith("phot.csv:4: Mars at ") and sun > 0
 
 
+def test_suspect_and_unsampled_measurements_are_told_apart(tmp_path):
+    """Seven hours of one Boston night, all V -1.21 but line 5 at -1.96 (twice the flux):
+    that line alone is suspect.  With target.sampling choosing 3 of the 7 times, the other
+    4 are counted as not sampled, not as outside the observability limits; a site name
+    longer than 16 characters survives the ephemeris file."""
+    rows = [f"2010-01-30T{h:02d}:00:00Z,observatorio-de-boston,V,"
+            f"{-1.96 if h == 6 else -1.21},0.01" for h in range(3, 10)]
+    sites = {"observatorio-de-boston": dict(zip(("lat_deg", "lon_deg", "elevation_m"),
+                                                (42.3601, -71.0589, 0.0), strict=True))}
+    (tmp_path / "phot.csv").write_text("\n".join(["utc,observatory,band,magnitude,uncertainty"]
+                                                 + rows) + "\n")
+
+    def config(name, **target):
+        return make_config(tmp_path, name=name, target=target, scene={"bands": ["V"]},
+                           observations={"file": str(tmp_path / "phot.csv"), "sites": sites},
+                           time={"start": "2010-01-01T00:00:00Z",
+                                 "stop": "2010-03-01T00:00:00Z", "step": "1day"},
+                           grid={"n_lon": 12, "n_lat": 6, "supersample": 2})
+
+    with pytest.warns(UserWarning, match=r"1 measurement\(s\) far from the rest of their "
+                                         r"band .* e.g. phot.csv:5: band V's disk albedo"):
+        files = run_to(config("phot-all"), tmp_path, until="observe")
+    with h5py.File(files["observe"]) as ob, h5py.File(files["ephemeris"]) as eph:
+        assert ob.attrs["n_suspect"] == 1 and ob.attrs["n_rows_not_sampled"] == 0
+        assert json.loads(ob.attrs["suspect_rows"])[0].startswith("phot.csv:5: band V's")
+        assert set(eph["site"][:].astype(str)) == {"observatorio-de-boston"}
+    files = run_to(config("phot-sampled", sampling={"kind": "uniform", "n": 3}), tmp_path,
+                   until="observe")
+    with h5py.File(files["observe"]) as ob:
+        assert ob.attrs["n_rows_not_sampled"] == 4
+        assert ob.attrs["n_rows_rejected_by_observability"] == 0
+
+
 def test_strict_photometry_refuses_the_file(tmp_path):
     from moonshine.photometry import PhotometryError
 

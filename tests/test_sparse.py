@@ -1,5 +1,7 @@
 """Sparse-prior MAP by MM-IRLS: monotone objective, stationarity, limiting cases, edges."""
 
+import warnings
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -202,9 +204,13 @@ def test_zero_data_give_the_zero_map(rule):
     grid, A, _, _, sigma = grid_problem()
     D, w = grid.differences()
     ne = accumulate(row_chunks(A), np.zeros(A.shape[0]), sigma)
-    with pytest.warns(UserWarning):  # the evidence (and the discrepancy) at their edges
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         res = sparse_map(ne, D, w, "auto", auto_rule=rule)
-    assert np.isfinite(res.strength).all() and np.all(res.x == 0)
+    said = [str(c.message) for c in caught]
+    assert any("edge of the strength grid" in m for m in said)  # no data favour any
+    assert not any("rose" in m for m in said)
+    assert np.isfinite(res.strength).all() and np.all(res.x == 0) and res.converged[0]
 
 
 def test_a_nearly_flat_warm_start_keeps_eps_at_its_level():
@@ -215,7 +221,10 @@ def test_a_nearly_flat_warm_start_keeps_eps_at_its_level():
     ne = accumulate(row_chunks(A), y, sigma)
     g = gaussian_posterior(ne, gaussian_precision(D, w), 1e6, std=False)
     assert np.ptp(g.mean) < 1e-4 * g.mean.max()
-    res = sparse_map(ne, D, w, 1e6, gaussian=g)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no rising step either
+        res = sparse_map(ne, D, w, 1e6, gaussian=g)
+    assert res.converged[0]
     assert res.eps[0] == pytest.approx(1e-6 * np.abs(g.mean).max())
     assert np.all(np.diff(res.objective[0]) <= 1e-12 * res.objective[0][0])
     # The best constant map under ||y - A x||^2 / 2 + beta r ||x||^2 (the ridge), which so

@@ -818,7 +818,8 @@ def gaussian_posterior_cg(ne, Q, strength="auto", *, ridge=DEFAULT_RIDGE, std=Tr
         if float(strength) < CG_MIN_STRENGTH:
             raise ValueError(f"reconstruction.strength: {float(strength):g} is below "
                              f"{CG_MIN_STRENGTH:g}, the smallest the matrix-free solver "
-                             "(grids too large for the normal matrix) keeps stable")
+                             "(grids too large for the normal matrix) keeps stable; use auto "
+                             "or a larger strength")
         alpha, X0 = float(strength) * scale, None
     X, prec, info = solve(alpha, ne.Aty, X0, rtol)
     x_std = None
