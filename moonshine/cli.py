@@ -361,7 +361,8 @@ def _interrupted_again(signum, frame):
 
 @main.command()
 @click.argument("config", type=click.Path(readable=False))
-def validate(config):
+@_cache_option()
+def validate(config, cache_dir):
     """Check an experiment file and print what it will run."""
     from .pipeline import chain, check_inputs, results_dir
     from .stages import check_replaceable
@@ -370,8 +371,7 @@ def validate(config):
     _one_line_warnings()
     try:
         check_inputs(exp)
-        # As `run` will, but for the overlap with a cache folder (validate is given none).
-        check_replaceable(results_dir(exp), exp.name, config=exp._path)
+        check_replaceable(results_dir(exp), exp.name, cache_dir, exp._path)  # as `run` will
     except ValueError as e:
         _fail(str(e))
     click.echo(f"{config}: valid {exp.kind} experiment '{exp.name}'; stages: "

@@ -949,6 +949,16 @@ class Experiment(Strict):
                     f"{n_pix} pixels, over reconstruction.memory_budget_gb "
                     f"{rec.memory_budget_gb:g}; use sigma_t: from-clouds without "
                     f"persistence_days, a coarser grid or a larger budget")
+        if self.kind == "planet":
+            from .inference.operators import solver_path
+
+            n_pix = self.grid.build().n_pix
+            if solver_path(n_pix, rec.memory_budget_gb * 1e9) != "normal":
+                raise ValueError(
+                    f"grid: the planet kind's solve forms the normal matrix, "
+                    f"{8.0 * n_pix**2 / 1e9:.3g} GB for {n_pix} pixels, over "
+                    f"reconstruction.memory_budget_gb {rec.memory_budget_gb:g}; use a coarser "
+                    "grid or a larger budget")
         if self.kind in ("earthshine", "rim") and not isinstance(rec.strength, str):
             from .inference.operators import CG_MIN_STRENGTH, solver_path
 

@@ -300,6 +300,8 @@ def test_another_experiments_results_folder_is_refused_before_any_work(tmp_path)
             f"error: {path}: output.dir: shared holds the result of experiment 'earth-year', "
             "not 'ci-small'")
     assert not list((tmp_path / "c").rglob("*.h5"))
+    r = run_cli("validate", path, "--cache-dir", tmp_path / "shared" / "cache", cwd=tmp_path)
+    assert "overlaps the cache folder" in _one_line_error(r)
     assert not (tmp_path / "results").exists()
 
 

@@ -104,6 +104,11 @@ BAD = [
     ("a site at latitude 95",
      _mars_file({"sites": {"pic-du-midi": {"lat_deg": 95, "lon_deg": 0.1}}}),
      "observations.sites.pic-du-midi.lat_deg: 95"),
+    ("a planet grid too large for its normal matrix", lambda d: d.update(
+        kind="planet", target={"body": "mars"}, grid={"kind": "latlon", "n_lon": 360,
+                                                      "n_lat": 180},
+        scene={"body": "mars", "brdf": {"model": "minnaert"}, "truth": {"uniform": 0.25}}),
+     "grid: the planet kind's solve forms the normal matrix, 33.6 GB for 64800 pixels"),
     ("a strength the matrix-free solver cannot keep", lambda d: d.update(
         reconstruction={"strength": 1e-9, "memory_budget_gb": 1e-6}),
      "reconstruction.strength: 1e-09 is below 1e-06, the smallest the matrix-free solver"),
