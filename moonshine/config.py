@@ -938,40 +938,40 @@ class Experiment(Strict):
         if m is not None and self.scene.clouds is None:
             raise ValueError("reconstruction.marginalize needs scene.clouds (a time-varying "
                              "map to marginalize)")
-        if m is not None and (m.sigma_t != "from-clouds" or m.persistence_days is not None):
-            from .inference.operators import solver_path
+        over = self._normal_matrix_over_budget()
+        if over and m is not None and (m.sigma_t != "from-clouds"
+                                       or m.persistence_days is not None):
+            raise ValueError(f"reconstruction.marginalize: a numeric sigma_t or "
+                             f"persistence_days needs the explicit normal matrix, {over}; use "
+                             "sigma_t: from-clouds without persistence_days, a coarser grid or "
+                             "a larger budget")
+        if over and self.kind == "planet":
+            raise ValueError(f"grid: the planet kind's solve forms the normal matrix, {over}; "
+                             "use a coarser grid or a larger budget")
+        if over and self.kind in ("earthshine", "rim") and not isinstance(rec.strength, str):
+            from .inference.operators import CG_MIN_STRENGTH
 
-            n_pix = self.grid.build().n_pix
-            if solver_path(n_pix, rec.memory_budget_gb * 1e9) != "normal":
-                raise ValueError(
-                    f"reconstruction.marginalize: a numeric sigma_t or persistence_days needs "
-                    f"the explicit normal matrix, {8.0 * n_pix**2 / 1e9:.3g} GB for "
-                    f"{n_pix} pixels, over reconstruction.memory_budget_gb "
-                    f"{rec.memory_budget_gb:g}; use sigma_t: from-clouds without "
-                    f"persistence_days, a coarser grid or a larger budget")
-        if self.kind == "planet":
-            from .inference.operators import solver_path
-
-            n_pix = self.grid.build().n_pix
-            if solver_path(n_pix, rec.memory_budget_gb * 1e9) != "normal":
-                raise ValueError(
-                    f"grid: the planet kind's solve forms the normal matrix, "
-                    f"{8.0 * n_pix**2 / 1e9:.3g} GB for {n_pix} pixels, over "
-                    f"reconstruction.memory_budget_gb {rec.memory_budget_gb:g}; use a coarser "
-                    "grid or a larger budget")
-        if self.kind in ("earthshine", "rim") and not isinstance(rec.strength, str):
-            from .inference.operators import CG_MIN_STRENGTH, solver_path
-
-            n_pix = self.grid.build().n_pix
-            if (float(rec.strength) < CG_MIN_STRENGTH
-                    and solver_path(n_pix, rec.memory_budget_gb * 1e9) != "normal"):
+            if float(rec.strength) < CG_MIN_STRENGTH:
                 raise ValueError(
                     f"reconstruction.strength: {float(rec.strength):g} is below "
                     f"{CG_MIN_STRENGTH:g}, the smallest the matrix-free solver keeps stable "
-                    f"(its {n_pix} pixels exceed reconstruction.memory_budget_gb "
-                    f"{rec.memory_budget_gb:g} for the normal matrix); use auto, a larger "
-                    "strength or a larger budget")
+                    f"(the normal matrix would be {over}); use auto, a larger strength or a "
+                    "larger budget")
         return self
+
+    def _normal_matrix_over_budget(self):
+        """``'X GB for N pixels, over reconstruction.memory_budget_gb B'`` when the normal
+        matrix (8 n_pix^2 bytes) exceeds the budget (the solve is then matrix-free), else
+        None."""
+        from .inference.operators import solver_path
+
+        if self.kind == "sculpture":
+            return None
+        n_pix, budget = self.grid.build().n_pix, self.reconstruction.memory_budget_gb
+        if solver_path(n_pix, budget * 1e9) == "normal":
+            return None
+        return (f"{8.0 * n_pix**2 / 1e9:.3g} GB for {n_pix} pixels, over "
+                f"reconstruction.memory_budget_gb {budget:g}")
 
     @property
     def observers(self):
