@@ -824,22 +824,36 @@ def read_resolution(f):
             **json.loads(f.attrs["resolution"])}
 
 
-def write_fits_maps(folder, grid, x_hat, x_std, x_true, band_names):
+def write_fits_maps(folder, grid, x_hat, x_std, x_true, band_names, body):
     """``x_hat.fits``, ``x_std.fits`` and ``x_true.fits`` in ``folder`` (:func:`write_fits`)."""
     for name, x, what in (("x_hat", x_hat, "reconstruction"), ("x_std", x_std, "posterior std"),
                           ("x_true", x_true, "truth")):
-        write_fits(folder / f"{name}.fits", grid, x, band_names, what)
+        write_fits(folder / f"{name}.fits", grid, x, band_names, what, body)
 
 
-def write_fits(path, grid, x, band_names, what):
-    """Plate-carree FITS cube (bands, lat, lon) with a CAR WCS in degrees."""
+#: Body codes of planetary FITS coordinates (Marmo et al. 2018, Earth Space Sci.,
+#: doi:10.1029/2018EA000388: ``CTYPE`` ``xxLN``/``xxLT``), which astropy.wcs reads as the
+#: body's frame.
+FITS_BODY_CODE = {"earth": "EA", "moon": "SE", "mars": "MA"}
+
+
+def write_fits(path, grid, x, band_names, what, body):
+    """Plate-carree FITS cube (bands, lat, lon) with a CAR WCS in degrees of the body-fixed
+    planetocentric longitude (east) and latitude of ``body``, on its mean sphere."""
     from astropy.io import fits
+
+    from .constants import RADIUS_KM
 
     if grid.kind != "latlon":
         return None
     img = grid.to_image(x)[:, ::-1, :]  # FITS rows run south to north
     h = fits.Header()
-    h["CTYPE1"], h["CTYPE2"] = "GLON-CAR", "GLAT-CAR"
+    code = FITS_BODY_CODE[body]
+    h["CTYPE1"], h["CTYPE2"] = f"{code}LN-CAR", f"{code}LT-CAR"
+    h["WCSNAME"] = "Bodycentric Body-Fixed"
+    h["OBJECT"] = body.capitalize()
+    for axis in "ABC":  # the model's sphere (DESIGN.md), m
+        h[f"{axis}_RADIUS"] = RADIUS_KM[body] * 1e3
     h["CUNIT1"], h["CUNIT2"] = "deg", "deg"
     h["CDELT1"], h["CDELT2"] = 360.0 / grid.n_lon, 180.0 / grid.n_lat
     h["CRPIX1"], h["CRPIX2"] = (grid.n_lon + 1) / 2.0, (grid.n_lat + 1) / 2.0
@@ -851,7 +865,7 @@ def write_fits(path, grid, x, band_names, what):
     return path
 
 
-@stage("report", "13", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
+@stage("report", "14", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
                                  "reconstruct"), sections=("output",))
 def report_stage(ctx, out):
     import time
@@ -958,7 +972,7 @@ def write_products(folder, exp, grid, bands, datasets, **attrs):
             f.attrs[key] = value
     if exp.output.fits:
         write_fits_maps(folder, grid, datasets["x_hat"], datasets["x_std"], datasets["x_true"],
-                        bands)
+                        bands, exp.scene.body)
 
 
 def _sha256(path):

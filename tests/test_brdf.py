@@ -29,8 +29,9 @@ def test_lambert_is_one_over_pi_where_lit_and_seen():
     np.testing.assert_array_equal(brdf.lambert(ci, ce), [1 / np.pi, 1 / np.pi, 0, 0, 0])
 
 
-def test_minnaert_closed_form_and_lambert_limit():
-    """0.5 (cos_i cos_e)^(k-1) by hand; k = 1 is the constant 0.5."""
+def test_minnaert_closed_form_and_constant_at_k_1():
+    """0.5 (cos_i cos_e)^(k-1) by hand; k = 1 is the constant 0.5 (the paper's 1/2, not
+    Lambert's 1/pi: see brdf.minnaert)."""
     assert brdf.minnaert(0.5, 0.5) == pytest.approx(0.5 * 0.25 ** (0.72 - 1))
     np.testing.assert_allclose(brdf.minnaert([0.3, 0.9], [0.7, 0.1], k=1.0), [0.5, 0.5])
     np.testing.assert_array_equal(brdf.minnaert([0.0, 0.5], [0.5, -0.1]), [0.0, 0.0])

@@ -142,6 +142,9 @@ def test_earth_facts():
     assert 0.25 < sahara < 0.5 and 0.055 < pacific < 0.08
     antarctica = _value_at(grid, x[0], -85, 0)
     assert 0.6 < antarctica <= 0.8
+    # East is east: Arabia (22 N, 47 E) against the open Atlantic at its mirror image
+    # (22 N, 47 W), which a map flipped east-west would swap.
+    assert _value_at(grid, x[0], 22, 47) > _value_at(grid, x[0], 22, -47) + 0.1
     mean = np.sum(x[0] * grid.solid_angle) / (4 * np.pi)
     assert 0.08 < mean < 0.2
     # gray is the Rec. 709 luminance of the linear channels (ITU-R BT.709 weights).
@@ -202,10 +205,14 @@ def test_mars_photometric_bands():
 
 
 def test_moon_facts():
-    """Mare Imbrium (33 N, 16 W) darker than far-side highlands (0 N, 180 E); 0.07-0.2."""
+    """Mare Imbrium (33 N, 16 W) darker than far-side highlands (0 N, 180 E); 0.07-0.2.
+    East is east: Mare Moscoviense (27.3 N, 147.9 E, IAU Gazetteer of Planetary
+    Nomenclature), a far-side mare, darker than the highlands at its mirror image
+    (27 N, 148 W); Imbrium's mirror is Serenitatis, as dark."""
     grid = LatLonGrid(75, 30)
     x = D.planetary_map("moon", grid, ["gray"])[0]
     assert _value_at(grid, x, 33, -16) < _value_at(grid, x, 0, 179) - 0.03
+    assert _value_at(grid, x, 27, 148) < _value_at(grid, x, 27, -148) - 0.03
     assert x.min() >= 0.07 and x.max() <= 0.20
 
 

@@ -318,6 +318,27 @@ def test_mars_orientation_matches_astronomy_engine():
         assert (w[k] - r.spin + 180.0) % 360.0 - 180.0 == pytest.approx(0.0, abs=1e-8)
 
 
+def test_mars_prime_meridian_keeps_the_viking_1_lander_at_47_95137_west():
+    """The IAU 2015 prime meridian was tied to the IAU 2009 one through the Viking 1
+    lander, 47.95137 W (VALIDATION.md; Kuchynka et al. 2014, Icarus 229, 340).  The
+    lander (22.27 N planetocentric) placed in the 2009 model (Archinal et al. 2011,
+    Table 1: alpha0 = 317.68143 - 0.1061 T, delta0 = 52.88650 - 0.0609 T,
+    W = 176.630 + 350.89198226 d) at its landing, 1976-07-20, comes back at 47.95137 W
+    in moonshine's 2015 model, to 0.005 deg (a wrong W0 or rate would move it)."""
+    from moonshine.grids import unit_vectors
+
+    jd = 2443009.5
+    d = jd - 2451545.0
+    T = d / 36525.0
+    iau2009 = E.iau_rotation([317.68143 - 0.1061 * T], [52.88650 - 0.0609 * T],
+                             [176.630 + 350.89198226 * d])[0]
+    icrf = iau2009 @ unit_vectors(np.radians(22.27), np.radians(-47.95137))
+    body = E.iau_rotation(*E.mars_orientation(np.array([jd])))[0].T @ icrf
+    west = -np.degrees(np.arctan2(body[1], body[0]))
+    assert west == pytest.approx(47.95137, abs=0.005)
+    assert np.degrees(np.arcsin(body[2])) == pytest.approx(22.27, abs=0.005)
+
+
 def test_splined_states_match_direct_evaluation():
     ts = E.timescale()
     t = ts.utc(2010, 3, 1, 0, np.arange(0, 3 * 1440, 3))

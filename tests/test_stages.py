@@ -218,20 +218,26 @@ def test_observations_that_see_no_pixel_are_a_value_error(budget):
 
 def test_fits_maps_place_each_pixel_at_its_longitude_and_latitude(tmp_path):
     """The FITS cubes' CAR WCS, read by astropy.wcs, puts every pixel centre at the
-    grid's own longitude and latitude (a map that stores them as values)."""
+    grid's own longitude and latitude (a map that stores them as values), in Mars's
+    body-fixed frame on its 3389.5 km sphere (IAU 2015 mean radius), not on the sky."""
     from astropy.io import fits
     from astropy.wcs import WCS
+    from astropy.wcs.utils import wcs_to_celestial_frame
 
     grid = LatLonGrid(n_lon=12, n_lat=6)
     lon, lat = np.degrees(grid.lon_rad), np.degrees(grid.lat_rad)
     write_fits_maps(tmp_path, grid, np.stack([lon, lat]), np.ones((2, grid.n_pix)),
-                    np.zeros((2, grid.n_pix)), ["lon", "lat"])
+                    np.zeros((2, grid.n_pix)), ["lon", "lat"], "mars")
     for name, content, value in (("x_std", "posterior std", 1.0), ("x_true", "truth", 0.0)):
         with fits.open(tmp_path / f"{name}.fits") as f:
             assert f[0].header["CONTENT"] == content and np.all(f[0].data == value)
     with fits.open(tmp_path / "x_hat.fits") as f:
         cube, header = f[0].data, f[0].header
     assert header["BANDS"] == "lon,lat" and header["CONTENT"] == "reconstruction"
+    frame = wcs_to_celestial_frame(WCS(header))
+    assert frame.name == "Mars"
+    assert frame.representation_type._equatorial_radius.to_value("km") == 3389.5
+    assert frame.representation_type._flattening == 0
     rows, cols = np.mgrid[:grid.n_lat, :grid.n_lon]
     world_lon, world_lat = WCS(header).celestial.pixel_to_world_values(cols, rows)
     np.testing.assert_allclose((cube[0] - world_lon + 180) % 360 - 180, 0, atol=1e-9)
