@@ -101,6 +101,26 @@ for _kind in ("int", "float"):
     _Loader.add_constructor(f"tag:yaml.org,2002:{_kind}", _number_1_2(_kind))
 
 
+def _timestamp_or_text(loader, node):
+    """PyYAML's timestamp, or the text itself where it is no date (``2010-13-01``), so that
+    the field's own check names the field and the value."""
+    try:
+        return yaml.SafeLoader.construct_yaml_timestamp(loader, node)
+    except ValueError:
+        return loader.construct_scalar(node)
+
+
+_Loader.add_constructor("tag:yaml.org,2002:timestamp", _timestamp_or_text)
+
+
+def _physical_memory_bytes():
+    """This machine's memory, bytes (POSIX ``sysconf``), or None where it cannot say."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
 def read_yaml(text):
     """Parse experiment YAML (see :class:`_Loader`); raises ``yaml.YAMLError``."""
     return yaml.load(text, Loader=_Loader)  # a SafeLoader subclass: no arbitrary objects
@@ -175,8 +195,10 @@ def parse_utc(value):
             text = value.strip()
             text = text[:-1] + "+00:00" if text[-1:] in ("Z", "z") else text
             dt = datetime.fromisoformat(text)
-        except ValueError:
-            raise ValueError("must be an ISO 8601 UTC time like 2010-01-01T00:00:00Z") from None
+        except ValueError as e:  # say why a well-formed one is no time (month 13, hour 25)
+            why = "" if str(e).startswith("Invalid isoformat") else f" ({e})"
+            raise ValueError(f"must be an ISO 8601 UTC time like 2010-01-01T00:00:00Z{why}")\
+                from None
     else:
         raise ValueError("must be an ISO 8601 UTC time like 2010-01-01T00:00:00Z")
     dt = dt.replace(tzinfo=timezone.utc) if dt.tzinfo is None else dt.astimezone(timezone.utc)
@@ -957,6 +979,16 @@ class Experiment(Strict):
                     f"{CG_MIN_STRENGTH:g}, the smallest the matrix-free solver keeps stable "
                     f"(the normal matrix would be {over}); use auto, a larger strength or a "
                     "larger budget")
+        if over and self.kind in ("earthshine", "rim"):
+            from .inference.operators import matrix_free_bytes
+
+            n_pix = self.grid.build().n_pix
+            need, ram = matrix_free_bytes(n_pix), _physical_memory_bytes()
+            if ram and need > ram:  # the budget only picks the path: this is the machine's
+                raise ValueError(
+                    f"grid: the matrix-free solve of {n_pix} pixels needs about "
+                    f"{need / 1e9:.3g} GB (its rank-400 preconditioner), more than this "
+                    f"machine's {ram / 1e9:.3g} GB; use a coarser grid")
         return self
 
     def _normal_matrix_over_budget(self):
@@ -1021,6 +1053,9 @@ def _unread_settings(exp):
         if exp.output.fits:
             return "output.fits: the sculpture kind writes no maps as FITS; set it false"
         return None
+    if exp.output.fits and exp.grid.kind != "latlon":
+        return (f"output.fits: FITS maps are plate-carree, for grid.kind latlon; a "
+                f"{exp.grid.kind} map is in reconstruction.h5 only; set it false")
     if exp.kind != "planet":
         return None
     if exp.target.orbit is not None:  # an exoplanet: the orbit places observer and Sun

@@ -254,8 +254,13 @@ def _dask_log_env(level):
         return
     name = logging.getLevelName(level).lower()
     quieter = logging.getLevelName(max(level, logging.WARNING)).lower()
+    # A cancelled task (an interrupt's teardown) is a state-machine WARNING in the worker,
+    # which the client's interrupt handler cannot reach: below -v, errors only.
+    cancels = logging.getLevelName(level if level <= logging.INFO
+                                   else max(level, logging.ERROR)).lower()
     with _environ("DASK_DISTRIBUTED__LOGGING", repr({
-            "distributed": name, "distributed.client": quieter, "distributed.gc": quieter})):
+            "distributed": name, "distributed.client": quieter, "distributed.gc": quieter,
+            "distributed.worker.state_machine": cancels})):
         yield
 
 

@@ -386,9 +386,12 @@ def test_cache_dir_must_be_a_folder(tmp_path, command, value, message):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]  # nothing written
 
 
-def test_an_impossible_date_is_one_line(tmp_path):
+@pytest.mark.parametrize("bad, why", [("2010-02-30T00:00:00Z", "day is out of range for month"),
+                                      ("2010-13-01T00:00:00Z", "month must be in 1..12"),
+                                      ("2010-02-20T25:00:00Z", "hour must be in 0..23")])
+def test_an_impossible_date_names_its_field(tmp_path, bad, why):
     path = tmp_path / "bad.yaml"
-    path.write_text(CI.read_text().replace("2010-02-20T00:00:00Z", "2010-02-30T00:00:00Z"))
-    assert "2010-02-30" not in CI.read_text() and "2010-02-30" in path.read_text()
+    path.write_text(CI.read_text().replace("2010-02-20T00:00:00Z", bad))
+    assert bad not in CI.read_text() and bad in path.read_text()
     line = _one_line_error(run_cli("validate", path, cwd=tmp_path))
-    assert "a value YAML cannot read: day is out of range for month" in line
+    assert f"time.start: '{bad}' must be an ISO 8601 UTC time" in line and why in line

@@ -169,6 +169,9 @@ BAD = [
     ("a sculpture as FITS", lambda d: [d.pop(k) for k in ("observer", "time", "grid")]
      and d.update(kind="sculpture", output={"fits": True}),
      "output.fits: the sculpture kind writes no maps as FITS"),
+    ("a HEALPix map as FITS", lambda d: d.update(grid={"kind": "healpix", "nside": 4},
+                                                 output={"fits": True}),
+     "output.fits: FITS maps are plate-carree, for grid.kind latlon; a healpix map"),
     ("an exoplanet seen from Boyden", lambda d: d.update(
         kind="planet", observer={"site": "boyden"},
         target={"body": "earth", "spin": {"period_h": 24},
@@ -560,3 +563,15 @@ def test_brdf_parameter_table_matches_the_models():
     assert all(lo <= brdf.HAPKE_MOON[k] <= hi for k, (lo, hi) in hapke.items())
     lo, hi = config.BRDF_PARAMS["minnaert"]["k"]
     assert lo <= brdf.MINNAERT_K_MARS <= hi and lo < 1.0 <= hi  # k = 1 is Lambert
+
+
+def test_a_matrix_free_solve_larger_than_the_machine_is_refused(monkeypatch):
+    """The rank-400 preconditioner of 1440 x 720 pixels, five 8-byte copies of 1,036,800 x
+    400 (16.6 GB), on a machine of 8 GB; 360 x 180 (1.04 GB) runs."""
+    monkeypatch.setattr(config, "_physical_memory_bytes", lambda: 8e9)
+    message = _message({"grid": {"kind": "latlon", "n_lon": 1440, "n_lat": 720}})
+    assert message.endswith("grid: the matrix-free solve of 1036800 pixels needs about 16.6 GB "
+                            "(its rank-400 preconditioner), more than this machine's 8 GB; "
+                            "use a coarser grid"), message
+    config.Experiment.model_validate({**GOOD, "grid": {"kind": "latlon", "n_lon": 360,
+                                                       "n_lat": 180}})

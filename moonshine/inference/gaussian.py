@@ -136,9 +136,16 @@ class _GramAccumulator:
         )
 
 
+#: Largest read of :func:`row_chunks`, bytes: a fine grid's rows are long (one row of a
+#: 3600 x 1800 grid is 52 MB), so a fixed row count alone can exhaust memory.
+CHUNK_BYTES = 2**28
+
+
 def row_chunks(A, chunk_rows=4096):
-    """Yield ``(row_slice, A_chunk)`` over the rows of ``A`` (numpy array or h5py dataset)."""
+    """Yield ``(row_slice, A_chunk)`` over the rows of ``A`` (numpy array or h5py dataset),
+    at most ``chunk_rows`` rows and :data:`CHUNK_BYTES` (float64) at a time."""
     n = A.shape[0]
+    chunk_rows = max(1, min(chunk_rows, CHUNK_BYTES // (8 * max(1, A.shape[1]))))
     for start in range(0, n, chunk_rows):
         s = slice(start, min(start + chunk_rows, n))
         yield s, np.asarray(A[s], dtype=float)

@@ -115,6 +115,13 @@ def solver_path(n_pix, budget=DEFAULT_MEMORY_BUDGET):
     return "normal" if 8.0 * n_pix**2 <= budget else "matrix-free"
 
 
+def matrix_free_bytes(n_pix, rank=DEFAULT_RANK):
+    """Peak client memory of the matrix-free solve, bytes: :meth:`GramOperator.nystrom`
+    holds five ``n_pix x rank`` float64 arrays at once (test vectors, their product, the
+    triangular solve, and the SVD's copy and factor)."""
+    return 5 * 8.0 * n_pix * min(rank, n_pix)
+
+
 # --- sources of rows of A -------------------------------------------------------------
 
 @dataclass
