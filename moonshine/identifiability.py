@@ -129,9 +129,17 @@ def resolution_from_transfer(A, grid, strength, weights=None, pixels=None, chunk
     return resolution(ne, gaussian_precision(D, w), float(strength), grid=grid, pixels=pixels)
 
 
+def seen(res):
+    """Whether each point-spread pixel is seen (k,): a pixel no observation sees has a
+    zero column of ``AtA``, hence an exactly zero column of R, whose spread and peak
+    offset mean nothing."""
+    return np.any(np.asarray(res["psf"]) != 0, axis=1)
+
+
 def summary(res, grid=None):
     """JSON-able summary for ``metrics.json``: mean diagonal, dof, resolved pixel count
-    (diagonal > 0.5) and, per point-spread pixel, its position, diagonal and spread."""
+    (diagonal > 0.5) and, per point-spread pixel, its position, diagonal, spread and
+    whether it is ``seen`` (spread and peak offset None where it is not)."""
     d = res["diag"]
     out = {"mean_diag": float(np.mean(d)), "dof": res["dof"],
            "n_resolved_half": int(np.sum(d > 0.5))}
@@ -139,10 +147,15 @@ def summary(res, grid=None):
         out["strength"] = res["strength"]
     if grid is not None and len(res["pixels"]):
         lat, lon = np.degrees(grid.lat_rad), np.degrees(grid.lon_rad)
+
+        def deg(name, i, ok):
+            return float(res[name][i]) if ok else None
+
         out["points"] = [{"lat_deg": float(lat[p]), "lon_deg": float(lon[p]),
-                          "diag": float(d[p]), "spread_deg": float(res["spread_deg"][i]),
-                          "peak_offset_deg": float(res["peak_offset_deg"][i])}
-                         for i, p in enumerate(res["pixels"])]
+                          "diag": float(d[p]), "spread_deg": deg("spread_deg", i, ok),
+                          "peak_offset_deg": deg("peak_offset_deg", i, ok), "seen": bool(ok)}
+                         for i, (p, ok) in enumerate(zip(res["pixels"], seen(res),
+                                                         strict=True))]
     return out
 
 
@@ -165,14 +178,21 @@ def resolution_figure(path, grid, res, title=""):
     norm = psf / np.where(peak > 0, peak, 1.0)
     shown = norm[np.argmax(norm, axis=0), np.arange(grid.n_pix)] if len(psf) else \
         np.zeros(grid.n_pix)
+    ok = seen(res)
+    unseen = f"; {np.sum(~ok)} never seen" if not ok.all() else ""
     plots.map_panel(axes[1], grid, shown, "point-spreads of the marked pixels (columns of "
-                    "R, each / its peak; blue: negative lobes)", cmap="RdBu_r", vmin=-1, vmax=1,
-                    label="relative")
+                    f"R, each / its peak; blue: negative lobes){unseen}", cmap="RdBu_r",
+                    vmin=-1, vmax=1, label="relative")
     colours = plt.get_cmap("tab10")
     for i, p in enumerate(res["pixels"]):
         axes[1].plot(lon[p], lat[p], "x", color=colours(i % 10), ms=8, mew=2)
         axes[0].plot(lon[p], lat[p], "x", color=colours(i % 10), ms=6, mew=1.5)
-        if grid.kind == "latlon":
+        if not ok[i]:  # a zero point-spread: say so rather than leave the map blank
+            east = lon[p] > 90  # the label on the side away from the map's edge
+            axes[1].annotate("never seen", (lon[p], lat[p]), xytext=(-6 if east else 6, 6),
+                             textcoords="offset points", ha="right" if east else "left",
+                             color=colours(i % 10), fontsize=8, fontweight="bold")
+        elif grid.kind == "latlon":
             # Three copies side by side, so that a contour across +-180 deg closes.
             img = np.tile(grid.to_image(norm[i]), 3)
             xs = np.linspace(-540, 540, 3 * grid.n_lon, endpoint=False) + 180.0 / grid.n_lon

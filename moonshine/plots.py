@@ -151,10 +151,17 @@ def light_curve_figure(path, utc, y, y_pred, sigma, unit="W m$^{-2}$ sr$^{-1}$",
     fig, (a0, a1) = plt.subplots(2, 1, figsize=(11, 5.2), sharex=True, height_ratios=[3, 1.3],
                                  constrained_layout=True)
     ms = 4 if len(t) < 2000 else 1
-    a0.plot(t, y, ".", ms=ms, color="0.3", label="observed y")
-    a0.plot(t, y_pred, ".", ms=ms * 0.6, color="tab:orange", label="predicted A x_hat")
+    # The prediction as wider discs under the data: an orange rim around each observed
+    # point (or each night's streak) shows both, where either on top of the other alone
+    # hides it, and a line would join nights and observatories the prediction does not.
+    # The discs are over twice as wide, so the rim shows around dots of about a pixel
+    # (a year of 3-minute points) too.
+    dot = ms * 0.6  # the data's dots (pt)
+    pred, = a0.plot(t, y_pred, "o", ms=2 * dot + 1, mew=0, color="tab:orange", zorder=2,
+                    label="predicted A x_hat")
+    obs, = a0.plot(t, y, "o", ms=dot, mew=0, color="k", zorder=3, label="observed y")
     a0.set_ylabel(f"{quantity} ({unit})", fontsize=8)
-    a0.legend(fontsize=8, markerscale=4)
+    a0.legend(handles=[obs, pred], fontsize=8, markerscale=3 / dot)
     res = (np.asarray(y) - np.asarray(y_pred)) / sigma
     a1.plot(t, res, ".", ms=ms, color="tab:blue")
     a1.axhline(0, color="k", lw=0.5)

@@ -865,7 +865,7 @@ def write_fits(path, grid, x, band_names, what, body):
     return path
 
 
-@stage("report", "14", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
+@stage("report", "15", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
                                  "reconstruct"), sections=("output",))
 def report_stage(ctx, out):
     import time

@@ -1,5 +1,7 @@
 """Resolution matrix: against an explicit inverse, the identity R = I - alpha M^-1 Q',
-closed-form limits, and exact symmetry."""
+closed-form limits, exact symmetry, and a marked pixel the data never see."""
+
+import json
 
 import numpy as np
 import pytest
@@ -89,3 +91,31 @@ def test_auto_strength_and_weights_and_summary(tmp_path):
     assert nearest_pixels(GRID, [(0.0, 0.0)])[0] in (2 * 12 + 6, 3 * 12 + 6)
     resolution_figure(tmp_path / "r.png", GRID, res)
     assert (tmp_path / "r.png").stat().st_size > 10_000
+
+
+def test_a_pixel_never_seen_is_reported_as_such(tmp_path, monkeypatch):
+    """A marked pixel no row sees has a zero point-spread: the summary keeps its keys but
+    says ``seen: false`` with null spread and peak offset (not 0 and a meaningless
+    offset), and the figure labels it "never seen" instead of leaving it blank."""
+    import matplotlib.pyplot as plt
+
+    from moonshine import plots
+
+    rng = np.random.default_rng(3)
+    A = rng.uniform(size=(40, GRID.n_pix))
+    A[:, 17] = 0.0
+    res = resolution(_ne(A), _Q(), 0.1, grid=GRID, pixels=[5, 17])
+    pts = json.loads(json.dumps(summary(res, GRID)))["points"]
+    assert [p["seen"] for p in pts] == [True, False]
+    assert set(pts[1]) == {"lat_deg", "lon_deg", "diag", "spread_deg", "peak_offset_deg",
+                           "seen"}
+    assert pts[1]["diag"] == 0.0 and pts[1]["spread_deg"] is None
+    assert pts[1]["peak_offset_deg"] is None
+    assert pts[0]["spread_deg"] > 0 and pts[0]["peak_offset_deg"] is not None
+    figs = []
+    monkeypatch.setattr(plots, "_save", lambda fig, path: figs.append(fig) or path)
+    resolution_figure(tmp_path / "r.png", GRID, res)
+    psf_panel = figs[0].axes[1]  # the maps come before their colour bars
+    assert [t.get_text() for t in psf_panel.texts] == ["never seen"]
+    assert "1 never seen" in psf_panel.get_title()
+    plt.close(figs[0])
