@@ -199,6 +199,11 @@ def _result_summary(path):
     head = f"{Path(path).parent}: "
     if "psnr_db" in m and "pearson_r" in m:
         head += f"PSNR {num(m['psnr_db'], '.2f')} dB, r = {num(m['pearson_r'], '.3f')}"
+        bands = m.get("bands")
+        if isinstance(bands, dict) and len(bands) > 1:  # a pooled r mixes the bands' levels
+            r = [b["pearson_r"] for b in bands.values() if b.get("pearson_r") is not None]
+            head += f" pooled over {len(bands)} bands" + (
+                f" (per band r = {min(r):.3f} to {max(r):.3f})" if r else "")
         if "n_pixels_seen" in m:
             head += (f" over the {m['n_pixels_scored']} pixels scored ({m['n_pixels_seen']} "
                      f"of {m['n_pixels']} seen)" if "n_pixels_scored" in m else
@@ -208,6 +213,9 @@ def _result_summary(path):
                      f"{num(m['uniform_fit']['psnr_db'], '.2f')} dB)")
     if "headline_run" in m:
         head += f" for {m['headline_run']}"
+    n_suspect = m.get("photometry", {}).get("n_suspect")
+    if n_suspect:
+        head += f"; {n_suspect} suspect measurement(s) in photometry.suspect_rows"
     runs = len(m.get("runs", []))
     figures = Path(path).parent / "figures"
     return head + (f"; {runs} runs in metrics.json" if runs else "") + (
@@ -364,14 +372,15 @@ def _interrupted_again(signum, frame):
 @_cache_option()
 def validate(config, cache_dir):
     """Check an experiment file and print what it will run."""
-    from .pipeline import chain, check_inputs, results_dir
+    from .pipeline import chain, check_inputs, folder_field, results_dir
     from .stages import check_replaceable
 
     exp = _load(config)
     _one_line_warnings()
     try:
         check_inputs(exp)
-        check_replaceable(results_dir(exp), exp.name, cache_dir, exp._path)  # as `run` will
+        check_replaceable(results_dir(exp), exp.name, cache_dir, exp._path,  # as `run` will
+                          field=folder_field(exp))
     except ValueError as e:
         _fail(str(e))
     click.echo(f"{config}: valid {exp.kind} experiment '{exp.name}'; stages: "

@@ -113,6 +113,10 @@ def _timestamp_or_text(loader, node):
 _Loader.add_constructor("tag:yaml.org,2002:timestamp", _timestamp_or_text)
 
 
+#: An experiment's name, which names its results folder.
+NAME_PATTERN = r"^[A-Za-z0-9_.-]+$"
+
+
 def _physical_memory_bytes():
     """This machine's memory, bytes (POSIX ``sysconf``), or None where it cannot say."""
     try:
@@ -213,17 +217,36 @@ class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+#: The built-in observing sites (:data:`moonshine.ephemeris.SITES`) and the geocentre.
+SITE_NAMES = ("boston", "boyden", "le-houga", "mauna-loa", "geocenter")
+
+
 class Observer(Strict):
-    site: Literal["boston", "boyden", "le-houga", "mauna-loa", "geocenter"] | None = None
+    site: Literal[SITE_NAMES] | None = None
     lat_deg: Float | None = Field(None, ge=-90, le=90)
     lon_deg: Float | None = Field(None, ge=-180, le=360)
     elevation_m: Float = Field(0.0, ge=-500, le=9000)
 
+    @field_validator("site", mode="before")
+    @classmethod
+    def _site_name(cls, v):
+        """A site's name forgiven its case, spaces and underscores, as in a photometry file
+        (``Mauna Loa`` is ``mauna-loa``); another place is told how to give it."""
+        from .photometry import observatory_name
+
+        if not isinstance(v, str):
+            return v
+        name = observatory_name(v, SITE_NAMES)
+        if name is None:
+            raise ValueError(f"must be {', '.join(SITE_NAMES[:-1])} or {SITE_NAMES[-1]}; for "
+                             "another place give lat_deg, lon_deg (and elevation_m) instead "
+                             "of site")
+        return name
+
     @model_validator(mode="after")
     def _one_kind(self):
         if self.site is None and (self.lat_deg is None or self.lon_deg is None):
-            raise ValueError("give site: boston|boyden|le-houga|mauna-loa|geocenter, "
-                             "or lat_deg and lon_deg")
+            raise ValueError(f"give site: {'|'.join(SITE_NAMES)}, or lat_deg and lon_deg")
         if self.site is not None and (self.lat_deg is not None or self.lon_deg is not None):
             raise ValueError("give either site or lat_deg/lon_deg, not both")
         if self.site is not None and self.elevation_m != 0.0:  # 0: the default, dumped too
@@ -853,7 +876,7 @@ class Output(Strict):
 
 
 class Experiment(Strict):
-    name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$", max_length=100)
+    name: str = Field(pattern=NAME_PATTERN, max_length=100)
     kind: Literal["earthshine", "rim", "planet", "sculpture"] = "earthshine"
     # One site, or a list of them (a network: rows from every site share the map).
     observer: Observer | list[Observer] = Field(default_factory=lambda: Observer(site="boston"))
@@ -1158,6 +1181,9 @@ def _describe(err):
         return f"must have at least {n} item{'' if n == 1 else 's'}"
     if kind == "literal_error":
         return "must be " + msg.removeprefix("Input should be ")
+    if kind == "string_pattern_mismatch" and ctx.get("pattern") == NAME_PATTERN:
+        return ("must be letters, digits, '_', '.' or '-' (it names the results folder: no "
+                "spaces or slashes)")
     if msg.startswith("Value error, "):
         return msg.removeprefix("Value error, ")
     return msg[0].lower() + msg[1:]

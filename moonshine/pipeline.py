@@ -176,6 +176,14 @@ def results_dir(exp):
     return Path(exp.output.dir) if exp.output.dir else Path("results") / exp.name
 
 
+def folder_field(exp, plan=False):
+    """What a refusal calls the results (or plan) folder: the key the user gave, or
+    where the folder comes from when they gave none."""
+    if plan:
+        return "plan folder (the results folder's name + '-plan')"
+    return "output.dir" if exp.output.dir else "results folder (output.dir not given)"
+
+
 def plan_dir(exp):
     """Where ``moonshine plan`` publishes: beside the run's results, never over them."""
     folder = results_dir(exp)
@@ -226,7 +234,7 @@ def run(exp, cache_dir, until=None, force=False, progress=None, summary=None, ex
         from .stages import check_replaceable
 
         check_replaceable(results_dir(exp), exp.name, cache_dir,  # before the work
-                          exp._path)
+                          exp._path, field=folder_field(exp))
     check_inputs(exp)
     rows = [r for r in plan(exp, cache) if r["name"] in names]
     keys = {r["name"]: r["key"] for r in rows}

@@ -273,7 +273,7 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
     from .config import Plan, time_offsets
     from .identifiability import summary
     from .inference.priors import gaussian_precision
-    from .pipeline import CHAINS, plan_dir, run, silent
+    from .pipeline import CHAINS, folder_field, plan_dir, run, silent
     from .stages_planet import evenly_spread
 
     # The plan scores candidate times' transfer rows; a rim's rows are one instant's points.
@@ -283,7 +283,7 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
                          "moonshine run")
     cfg = exp.plan or Plan()
     S.check_replaceable(plan_dir(exp), exp.name, cache_dir,  # before the work
-                        exp._path, entries=S.PLAN_ENTRIES)
+                        exp._path, entries=S.PLAN_ENTRIES, field=folder_field(exp, plan=True))
     budget = budget if budget is not None else cfg.budget
     if budget is None:
         raise ValueError("give --budget K (or plan: {budget: K} in the config)")
@@ -438,9 +438,15 @@ def _resolution(rows, sigma, grid, lam, Qp):
 
 
 def comparison_table(runs):
-    """Markdown table: planned, random (mean and spread of the draws) and uniform."""
+    """Markdown table: planned, random (mean and spread of the draws) and uniform; for a
+    budget of nights, a note that the designs then differ in their numbers of times."""
     head = ("| design | observations | mean posterior std | PSNR (dB) | r | SSIM |\n"
             "|---|---|---|---|---|---|\n")
+    counts = {r["n_observations"] for r in runs}
+    if runs and runs[0].get("unit") == "nights" and len(counts) > 1:
+        head = ("A budget of nights: each design observes every time of its nights, so the "
+                "designs hold different numbers of observations (the planned nights tend to "
+                "be the longer ones).\n\n" + head)
     lines = []
     for name in ("planned", "random", "uniform"):
         rs = [r for r in runs if r["variant"] == name]
@@ -449,7 +455,7 @@ def comparison_table(runs):
         cell = {}
         for k in ("mean_posterior_std", "psnr_db", "pearson_r", "ssim", "n_observations"):
             vals = np.array([r[k] for r in rs], float)
-            cell[k] = (f"{vals.mean():.4g} +- {vals.std(ddof=1):.2g}" if len(rs) > 1
+            cell[k] = (f"{vals.mean():.4g} +- {vals.std(ddof=1):.2g}" if np.ptp(vals) > 0
                        else f"{vals[0]:.4g}")
         label = f"{name} ({len(rs)} draws)" if len(rs) > 1 else name
         lines.append(f"| {label} | {cell['n_observations']} | {cell['mean_posterior_std']} | "

@@ -83,7 +83,7 @@ def maps_figure(path, grid, x_true, x_hat, x_std, coverage, metrics, band="gray"
     vmax = float(np.nanpercentile(x_true, 99.5)) or 1.0
     fig, axes = plt.subplots(2, 3, figsize=(15, 6.4), constrained_layout=True)
     map_panel(axes[0, 0], grid, x_true, f"truth ({band})", vmin=vmin, vmax=vmax, label="albedo")
-    map_panel(axes[0, 1], grid, x_hat, f"reconstruction: {_metric_text(metrics)}",
+    map_panel(axes[0, 1], grid, x_hat, f"reconstruction ({band}): {_metric_text(metrics)}",
               vmin=vmin, vmax=vmax, label="albedo")
     err = np.abs(x_hat - x_true)
     mean_err = np.mean(err[scored] if scored is not None else err)

@@ -673,6 +673,23 @@ def _json_safe(v):
     return v
 
 
+#: How far outside the physical albedo range [0, 1] a map may stray before the report
+#: warns: a map off by more than the range itself is fitting noise or inconsistent data.
+UNPHYSICAL_MARGIN = 1.0
+
+
+def warn_if_unphysical(x_hat, what, n_obs, n_pix):
+    """Warn when ``x_hat`` leaves ``[-margin, 1 + margin]`` (:data:`UNPHYSICAL_MARGIN`)."""
+    import warnings
+
+    lo, hi = float(np.min(x_hat)), float(np.max(x_hat))
+    if lo < -UNPHYSICAL_MARGIN or hi > 1.0 + UNPHYSICAL_MARGIN:
+        warnings.warn(f"{what}: the map's albedo spans {lo:.3g} to {hi:.3g}, far outside "
+                      f"0 to 1: {n_obs} observation(s) for {n_pix} pixels cannot pin it, or "
+                      "they disagree with the model (bad or suspect measurements, units, "
+                      "the phase correction)", stacklevel=2)
+
+
 def score(x_hat, x_true, grid, coverage, x_std=None):
     """Metrics of one reconstruction over the pixels the data see (coverage mask), with
     how well its posterior std ``x_std`` (if given) describes its error there."""
@@ -893,6 +910,7 @@ def report_stage(ctx, out):
                  **score(x_var[i, k], x_true, grid, coverage, s_var[i, k])[0],
                  "strength": vdiags[i][k]["strength"]}
                 for i, v in enumerate(variants) for k, psnr in enumerate(levels)]
+    warn_if_unphysical(x_hat_l[0], exp.name, int(tr["A"].shape[0]), grid.n_pix)
     seconds = input_seconds(ctx)
     metrics = {**{k: runs[0][k] for k in ("psnr_db", "pearson_r", "ssim", "std_calibration",
                                           "regions", "hemispheres", "all_pixels", "strength")},
@@ -1015,17 +1033,20 @@ PLAN_ENTRIES = frozenset({"metrics.json", "figures", "plan.h5", "plan.md", "sche
 FIGURE_EXTRAS = frozenset({"sculpture_table.md"})
 
 
-def check_replaceable(folder, experiment, cache_dir=None, config=None, entries=RESULT_ENTRIES):
+def check_replaceable(folder, experiment, cache_dir=None, config=None, entries=RESULT_ENTRIES,
+                      field="output.dir"):
     """Refuse to replace ``folder`` unless it is absent, empty or a results folder (its
     ``metrics.json`` and nothing but ``entries``, PNGs in ``figures``) of the same
     ``experiment`` name, outside ``cache_dir``: publishing swaps the whole folder, and must
     never delete a user's files, another experiment's result, a plan or the cache.
     ``entries``: :data:`RESULT_ENTRIES` or :data:`PLAN_ENTRIES`; ``config``: the experiment
-    file, named first in the refusal."""
+    file, named first in the refusal; ``field``: what the refusal calls the folder
+    (:func:`moonshine.pipeline.folder_field`)."""
     try:
         _check_replaceable(folder, experiment, cache_dir, entries)
     except ValueError as e:
-        raise ValueError(f"{config}: {e}" if config is not None else str(e)) from None
+        text = f"{field}: {e}"
+        raise ValueError(f"{config}: {text}" if config is not None else text) from None
 
 
 def _check_replaceable(folder, experiment, cache_dir, entries):
@@ -1034,32 +1055,32 @@ def _check_replaceable(folder, experiment, cache_dir, entries):
 
     folder = Path(folder)
     if folder.is_symlink() and not folder.exists():
-        raise ValueError(f"output.dir: {folder} is a broken symbolic link; give a new or "
+        raise ValueError(f"{folder} is a broken symbolic link; give a new or "
                          "empty folder")
     if cache_dir is not None:
         here, cache = folder.resolve(), Path(cache_dir).resolve()
         if here == cache or cache in here.parents or here in cache.parents:
-            raise ValueError(f"output.dir: {folder} overlaps the cache folder {cache_dir}; "
-                             "give a folder outside it")
+            raise ValueError(f"{folder} overlaps the cache folder {cache_dir} "
+                             "(--cache-dir); give either a folder outside the other")
     base = folder.parent
     while not base.exists() and base != base.parent:
         base = base.parent
     if not base.is_dir():
-        raise ValueError(f"output.dir: cannot make {folder}: {base} is a file")
+        raise ValueError(f"cannot make {folder}: {base} is a file")
     if not folder.exists():
         if not os.access(base, os.W_OK | os.X_OK):
-            raise ValueError(f"output.dir: cannot make {folder}: {base} is not writable")
+            raise ValueError(f"cannot make {folder}: {base} is not writable")
         return
     if not folder.is_dir():
-        raise ValueError(f"output.dir: {folder} is a file; give a new or empty folder")
+        raise ValueError(f"{folder} is a file; give a new or empty folder")
     names = {p.name for p in folder.iterdir()}
     if names and "metrics.json" not in names:
-        raise ValueError(f"output.dir: {folder} exists and is not a moonshine results folder "
+        raise ValueError(f"{folder} exists and is not a moonshine results folder "
                          "(no metrics.json); give a new or empty folder")
     foreign = sorted(names - entries)
     if foreign and set(foreign) <= (RESULT_ENTRIES | PLAN_ENTRIES):
         what = "plan (moonshine plan)" if entries is RESULT_ENTRIES else "run's result"
-        raise ValueError(f"output.dir: {folder} holds a {what}, which publishing would "
+        raise ValueError(f"{folder} holds a {what}, which publishing would "
                          "delete; give another folder or remove it")
     if (folder / "figures").is_dir():  # figures are PNGs, named per band and run
         foreign += sorted(f"figures/{p.name}" for p in (folder / "figures").iterdir()
@@ -1067,7 +1088,7 @@ def _check_replaceable(folder, experiment, cache_dir, entries):
                                                  and p.name not in FIGURE_EXTRAS))
     if foreign:
         shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
-        raise ValueError(f"output.dir: {folder} holds files a result does not ({shown}), "
+        raise ValueError(f"{folder} holds files a result does not ({shown}), "
                          "which publishing would delete; move them or give another folder")
     try:
         earlier = json.loads((folder / "metrics.json").read_text())
@@ -1075,7 +1096,7 @@ def _check_replaceable(folder, experiment, cache_dir, entries):
         earlier = None
     earlier = earlier.get("experiment") if isinstance(earlier, dict) else None
     if earlier is not None and earlier != experiment:
-        raise ValueError(f"output.dir: {folder} holds the result of experiment {earlier!r}, "
+        raise ValueError(f"{folder} holds the result of experiment {earlier!r}, "
                          f"not {experiment!r}; give another folder or remove it")
 
 

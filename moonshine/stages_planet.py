@@ -714,6 +714,9 @@ def planet_report_stage(ctx, out):
             res["bands"] = per_band
         else:
             res["strength"] = per_band[bands[0]]["strength"]
+        S.warn_if_unphysical(x_hat_r[r], exp.name if len(runs) == 1 else
+                             f"{exp.name}, {desc['sampling']} n = {desc['n']}", len(rows),
+                             grid.n_pix)
         results.append(res)
         cover.append((cov, frac, seen, rows))
     # A blind exoplanet fit's resolution needs A at the fitted spin: its report adds it.
@@ -881,8 +884,8 @@ def _figures(folder, exp, grid, eph, tr, ob, x_true, x_hat_r, x_std_r, runs, res
         k = results[r].get("realizations", 1)
         plots.maps_figure(folder / f"maps_{_slug(d)}.png", grid, x_true[main], x_hat_r[r, main],
                           x_std_r[r, main], cov, m, band, seen,
-                          f"{labels[r]}: draw 0 of {k} (the means are in runs.png)" if k > 1
-                          else labels[r], vmin=vmin)
+                          f"{exp.name}, {labels[r]}: draw 0 of {k} (the means are in runs.png)"
+                          if k > 1 else f"{exp.name}, {labels[r]}", vmin=vmin)
     # Fig. 7(a, b): where the light comes from, for the first run.
     cov, frac, seen, rows = cover[0]
     fig, axes = plt.subplots(1, 3, figsize=(16, 3.3), constrained_layout=True)

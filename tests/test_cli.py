@@ -386,6 +386,17 @@ def test_cache_dir_must_be_a_folder(tmp_path, command, value, message):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]  # nothing written
 
 
+def test_a_refused_default_results_folder_is_not_called_output_dir(tmp_path):
+    """Without output.dir the refusal says where the folder came from, and names
+    --cache-dir when that is what overlaps it."""
+    r = run_cli("run", CI, "--cache-dir", tmp_path / "results" / "ci-small" / "cache",
+                cwd=tmp_path)
+    line = _one_line_error(r)
+    assert ": results folder (output.dir not given): results/ci-small overlaps the cache " \
+           "folder" in line and "(--cache-dir)" in line, line
+    assert not (tmp_path / "results").exists()
+
+
 @pytest.mark.parametrize("bad, why", [("2010-02-30T00:00:00Z", "day is out of range for month"),
                                       ("2010-13-01T00:00:00Z", "month must be in 1..12"),
                                       ("2010-02-20T25:00:00Z", "hour must be in 0..23")])

@@ -82,6 +82,8 @@ BAD = [
             "sigma_t": 0.05}}), "reconstruction.marginalize"),
     # A name of only dots would make results/<name> the results folder or its parent.
     ("name ..", lambda d: d.update(name=".."), "name: '..' must not be only dots"),
+    ("name with a space", lambda d: d.update(name="my run"),
+     "name: 'my run' must be letters, digits, '_', '.' or '-' (it names the results folder"),
     ("name .", lambda d: d.update(name="."), "name: '.' must not be only dots"),
     # Sculpture settings that used to pass validate and fail in the run (through the CLI).
     ("sculpture unknown prior", lambda d: d.update(kind="sculpture", sculpture={
@@ -201,8 +203,19 @@ BAD = [
      "observer[1]: 10.000,360.000 is listed twice"),
     ("a bad site in a network", lambda d: d.update(observer=[{"site": "boston"},
                                                             {"site": "paris"}]),
-     "observer[1].site: 'paris' must be 'boston'"),
+     "observer[1].site: 'paris' must be boston, boyden, le-houga, mauna-loa or geocenter; "
+     "for another place give lat_deg, lon_deg"),
 ]
+
+
+def test_site_names_forgive_case_spaces_and_underscores():
+    """As in a photometry file's observatory column; the canonical config (and so every
+    cache key) holds the name itself."""
+    for given, name in (("Boston", "boston"), ("Mauna Loa", "mauna-loa"),
+                        ("le_houga", "le-houga")):
+        exp = config.Experiment.model_validate({**GOOD, "observer": {"site": given}})
+        assert exp.observer.site == name
+        assert json.loads(exp.canonical_json())["observer"]["site"] == name
 
 
 def _assert_refused(tmp_path, cfg, field):

@@ -192,3 +192,21 @@ def test_a_network_budget_is_bounded_by_instants_of_every_site(tmp_path):
         run_plan(load(path), tmp_path / "cache", budget=600)
     with pytest.raises(ValueError, match=r"--budget 200 exceeds the 132 candidate times"):
         run_plan(load(path), tmp_path / "cache", budget=200)  # counted after the work
+
+
+def test_comparison_table_says_when_a_budget_of_nights_holds_unequal_counts():
+    """Equal counts print once (no '+- 0'); a budget of nights with unequal counts says so."""
+    from moonshine.planner import comparison_table
+
+    def run(variant, n_obs, unit):
+        return {"variant": variant, "unit": unit, "n_observations": n_obs,
+                "mean_posterior_std": 0.1, "psnr_db": 18.0, "pearson_r": 0.7, "ssim": 0.5}
+
+    times = comparison_table([run("planned", 200, "times"), run("random", 200, "times"),
+                              run("random", 200, "times"), run("uniform", 200, "times")])
+    assert "| random (2 draws) | 200 |" in times and "+- 0" not in times
+    assert "different numbers of observations" not in times
+    nights = comparison_table([run("planned", 1686, "nights"), run("random", 800, "nights"),
+                               run("random", 950, "nights"), run("uniform", 782, "nights")])
+    assert nights.startswith("A budget of nights") and "| random (2 draws) | 875 +- 1.1e+02 |" \
+        in nights
