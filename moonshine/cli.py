@@ -199,11 +199,7 @@ def _result_summary(path):
     head = f"{Path(path).parent}: "
     if "psnr_db" in m and "pearson_r" in m:
         head += f"PSNR {num(m['psnr_db'], '.2f')} dB, r = {num(m['pearson_r'], '.3f')}"
-        bands = m.get("bands")
-        if isinstance(bands, dict) and len(bands) > 1:  # a pooled r mixes the bands' levels
-            r = [b["pearson_r"] for b in bands.values() if b.get("pearson_r") is not None]
-            head += f" pooled over {len(bands)} bands" + (
-                f" (per band r = {min(r):.3f} to {max(r):.3f})" if r else "")
+        head += _pooled_bands(m, Path(path).parent / "reconstruction.h5")
         if "n_pixels_seen" in m:
             head += (f" over the {m['n_pixels_scored']} pixels scored ({m['n_pixels_seen']} "
                      f"of {m['n_pixels']} seen)" if "n_pixels_scored" in m else
@@ -220,6 +216,25 @@ def _result_summary(path):
     figures = Path(path).parent / "figures"
     return head + (f"; {runs} runs in metrics.json" if runs else "") + (
         f"; figures in {figures}" if figures.is_dir() else "")
+
+
+def _pooled_bands(metrics, h5_path):
+    """`` (pooled over N bands; per band a to b)`` for a result of several bands, whose
+    headline r mixes the bands' levels; else ``''``.  The bands are those of
+    ``reconstruction.h5``; the per-band r, a planet report's ``bands``."""
+    import h5py
+
+    try:
+        with h5py.File(h5_path, "r") as f:
+            n = len(f.attrs["bands"])
+    except (OSError, KeyError):
+        return ""
+    if n < 2:
+        return ""
+    per_band = metrics.get("bands") if isinstance(metrics.get("bands"), dict) else {}
+    r = [b["pearson_r"] for b in per_band.values() if b.get("pearson_r") is not None]
+    return f" (pooled over {n} bands" + (f"; per band {min(r):.3f} to {max(r):.3f})"
+                                         if r else ")")
 
 
 def _cache_dir(ctx, param, value):

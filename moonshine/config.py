@@ -118,11 +118,13 @@ NAME_PATTERN = r"^[A-Za-z0-9_.-]+$"
 
 
 def _physical_memory_bytes():
-    """This machine's memory, bytes (POSIX ``sysconf``), or None where it cannot say."""
+    """This machine's memory, bytes (POSIX ``sysconf``; a container's limit may be lower),
+    or None where it cannot say (``sysconf`` raises, or returns -1)."""
     try:
-        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+        n = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     except (AttributeError, OSError, ValueError):
         return None
+    return n if n > 0 else None
 
 
 def read_yaml(text):
@@ -1003,15 +1005,15 @@ class Experiment(Strict):
                     f"(the normal matrix would be {over}); use auto, a larger strength or a "
                     "larger budget")
         if over and self.kind in ("earthshine", "rim"):
-            from .inference.operators import matrix_free_bytes
+            from .inference.operators import DEFAULT_RANK, matrix_free_bytes
 
             n_pix = self.grid.build().n_pix
             need, ram = matrix_free_bytes(n_pix), _physical_memory_bytes()
             if ram and need > ram:  # the budget only picks the path: this is the machine's
                 raise ValueError(
                     f"grid: the matrix-free solve of {n_pix} pixels needs about "
-                    f"{need / 1e9:.3g} GB (its rank-400 preconditioner), more than this "
-                    f"machine's {ram / 1e9:.3g} GB; use a coarser grid")
+                    f"{need / 1e9:.3g} GB (its rank-{DEFAULT_RANK} preconditioner), more "
+                    f"than this machine's {ram / 1e9:.3g} GB; use a coarser grid")
         return self
 
     def _normal_matrix_over_budget(self):

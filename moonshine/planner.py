@@ -413,7 +413,8 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
             _figures(tmp / "figures", grid, x_true, maps, runs, design, utc, unit, res)
         return metrics
 
-    S.publish(plan_dir(exp), build, exp.name, entries=S.PLAN_ENTRIES)
+    S.publish(plan_dir(exp), build, exp.name, entries=S.PLAN_ENTRIES,
+              field=folder_field(exp, plan=True))
     return metrics
 
 
@@ -455,8 +456,9 @@ def comparison_table(runs):
         cell = {}
         for k in ("mean_posterior_std", "psnr_db", "pearson_r", "ssim", "n_observations"):
             vals = np.array([r[k] for r in rs], float)
-            cell[k] = (f"{vals.mean():.4g} +- {vals.std(ddof=1):.2g}" if np.ptp(vals) > 0
-                       else f"{vals[0]:.4g}")
+            same = len(set(vals.tolist())) == 1  # NaN != NaN: NaNs are never "the same"
+            cell[k] = (f"{vals.mean():.4g} +- {vals.std(ddof=1):.2g}" if len(rs) > 1
+                       and not same else f"{vals[0]:.4g}")
         label = f"{name} ({len(rs)} draws)" if len(rs) > 1 else name
         lines.append(f"| {label} | {cell['n_observations']} | {cell['mean_posterior_std']} | "
                      f"{cell['psnr_db']} | {cell['pearson_r']} | {cell['ssim']} |")

@@ -16,7 +16,7 @@ from . import ephemeris, observability
 from .config import time_offsets
 from .constants import DAY_S, EARTH_RADIUS_KM
 from .metrics import COVERAGE_RULE
-from .pipeline import stage
+from .pipeline import folder_field, stage
 
 #: Night bins: a gap of more than this many time steps starts a new night; for
 #: explicit time lists (no step) a gap of more than 6 hours does.
@@ -910,7 +910,8 @@ def report_stage(ctx, out):
                  **score(x_var[i, k], x_true, grid, coverage, s_var[i, k])[0],
                  "strength": vdiags[i][k]["strength"]}
                 for i, v in enumerate(variants) for k, psnr in enumerate(levels)]
-    warn_if_unphysical(x_hat_l[0], exp.name, int(tr["A"].shape[0]), grid.n_pix)
+    headline = x_var[0, 0] if "x_hat_variants" in rc else x_hat_l[0]  # runs[0]'s map
+    warn_if_unphysical(headline, exp.name, int(tr["A"].shape[0]), grid.n_pix)
     seconds = input_seconds(ctx)
     metrics = {**{k: runs[0][k] for k in ("psnr_db", "pearson_r", "ssim", "std_calibration",
                                           "regions", "hemispheres", "all_pixels", "strength")},
@@ -966,7 +967,7 @@ def report_stage(ctx, out):
         seconds["report"] = time.perf_counter() - t_start
         return metrics
 
-    publish(ctx.results_dir, build, ctx.exp.name)
+    publish(ctx.results_dir, build, ctx.exp.name, field=folder_field(ctx.exp))
     bar.close()
 
 
@@ -1061,7 +1062,7 @@ def _check_replaceable(folder, experiment, cache_dir, entries):
         here, cache = folder.resolve(), Path(cache_dir).resolve()
         if here == cache or cache in here.parents or here in cache.parents:
             raise ValueError(f"{folder} overlaps the cache folder {cache_dir} "
-                             "(--cache-dir); give either a folder outside the other")
+                             "(--cache-dir); give folders that do not overlap")
     base = folder.parent
     while not base.exists() and base != base.parent:
         base = base.parent
@@ -1100,12 +1101,13 @@ def _check_replaceable(folder, experiment, cache_dir, entries):
                          f"not {experiment!r}; give another folder or remove it")
 
 
-def publish(final, build, experiment, entries=RESULT_ENTRIES):
+def publish(final, build, experiment, entries=RESULT_ENTRIES, field="output.dir"):
     """Write a results folder atomically: ``build(tmp)`` fills a temporary folder beside it.
 
     ``build`` returns the metrics dict, written last as ``metrics.json`` with the
     ``experiment`` name first; the folder then replaces ``final`` by renames, so a reader
-    never sees half a result.
+    never sees half a result.  ``field``: what a refusal calls the folder
+    (:func:`check_replaceable`).
     """
     import shutil
     from pathlib import Path
@@ -1113,12 +1115,12 @@ def publish(final, build, experiment, entries=RESULT_ENTRIES):
     from .cache import new_temporary
 
     final = Path(final)
-    check_replaceable(final, experiment, entries=entries)
+    check_replaceable(final, experiment, entries=entries, field=field)
     try:
         final.parent.mkdir(parents=True, exist_ok=True)
         tmp = new_temporary(final.parent, f".{final.name}.", folder_too=True)
     except OSError as e:  # e.g. a read-only or virtual file system
-        raise ValueError(f"output.dir: cannot write {final}: {e.strerror or e}") from None
+        raise ValueError(f"{field}: cannot write {final}: {e.strerror or e}") from None
     try:
         (tmp / "figures").mkdir()
         metrics = {"experiment": experiment, **build(tmp)}
@@ -1152,5 +1154,5 @@ def sculpture_stage(ctx, out):
         metrics["seconds"] = {"sculpture": metrics["seconds"]}
         return metrics
 
-    publish(ctx.results_dir, build, ctx.exp.name)
+    publish(ctx.results_dir, build, ctx.exp.name, field=folder_field(ctx.exp))
 

@@ -33,7 +33,7 @@ from . import exoplanet as X
 from . import stages as S
 from . import stages_planet as P
 from .constants import RADIUS_KM
-from .pipeline import STAGES, Stage
+from .pipeline import STAGES, Stage, folder_field
 
 KIND = "planet"
 
@@ -337,7 +337,7 @@ def exo_report_stage(ctx, out):
                                  rc)
         return metrics
 
-    S.publish(ctx.results_dir, build, ctx.exp.name)
+    S.publish(ctx.results_dir, build, ctx.exp.name, field=folder_field(ctx.exp))
 
 
 def _fitted_transfer(exp, tr, rc):

@@ -47,7 +47,7 @@ from . import stages as S
 from .constants import RADIUS_KM
 from .grids import normalized
 from .metrics import COVERAGE_RULE
-from .pipeline import STAGES, Stage, extends, stage
+from .pipeline import STAGES, Stage, extends, folder_field, stage
 
 KIND = ("planet",)
 
@@ -715,8 +715,7 @@ def planet_report_stage(ctx, out):
         else:
             res["strength"] = per_band[bands[0]]["strength"]
         S.warn_if_unphysical(x_hat_r[r], exp.name if len(runs) == 1 else
-                             f"{exp.name}, {desc['sampling']} n = {desc['n']}", len(rows),
-                             grid.n_pix)
+                             f"{exp.name}, {_run_label(desc)}", len(rows), grid.n_pix)
         results.append(res)
         cover.append((cov, frac, seen, rows))
     # A blind exoplanet fit's resolution needs A at the fitted spin: its report adds it.
@@ -784,7 +783,7 @@ def planet_report_stage(ctx, out):
         seconds["report"] = time.perf_counter() - t_start
         return metrics
 
-    S.publish(ctx.results_dir, build, ctx.exp.name)
+    S.publish(ctx.results_dir, build, ctx.exp.name, field=folder_field(ctx.exp))
     bar.close()
 
 

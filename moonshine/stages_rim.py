@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from . import stages as S
-from .pipeline import extends, stage
+from .pipeline import extends, folder_field, stage
 from .stages import _create_A, publish, report_stage, score
 
 #: Sampling rule, recorded with the transfer stage (see moonshine.transport.rim).
@@ -234,7 +234,7 @@ def rim_report_stage(ctx, out):
         metrics["seconds"]["report"] = time.perf_counter() - t_start
         return metrics
 
-    publish(ctx.results_dir, build, ctx.exp.name)
+    publish(ctx.results_dir, build, ctx.exp.name, field=folder_field(ctx.exp))
 
 
 # --- figures ------------------------------------------------------------------------

@@ -211,6 +211,9 @@ BAD = [
 def test_site_names_forgive_case_spaces_and_underscores():
     """As in a photometry file's observatory column; the canonical config (and so every
     cache key) holds the name itself."""
+    from moonshine.photometry import OBSERVATORIES
+
+    assert set(config.SITE_NAMES) == set(OBSERVATORIES)  # a photometry file's sites too
     for given, name in (("Boston", "boston"), ("Mauna Loa", "mauna-loa"),
                         ("le_houga", "le-houga")):
         exp = config.Experiment.model_validate({**GOOD, "observer": {"site": given}})
