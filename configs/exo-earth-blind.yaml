@@ -1,7 +1,8 @@
 # The Earth twin of exo-earth.yaml with its spin unknown (beyond the paper): the
 # rotation period comes from the periodogram of the light curve, then period, obliquity
 # and pole azimuth from the Gaussian marginal likelihood (evidence) on a coarse map grid;
-# the map is then reconstructed at the fitted spin.  The spin values below only simulate
+# the map is then reconstructed at the fitted spin (periods from 12 h: a 3 h cadence
+# samples no shorter ones with the two-term periodogram).  The spin values below only simulate
 # the light curve; the epoch and prime meridian remain the (unobservable) longitude origin.
 name: exo-earth-blind
 kind: planet
@@ -22,7 +23,7 @@ target:
     azimuth_deg: 30
     prime_meridian_deg: 0
     known: false
-    search: {period_range_h: [4, 200], obliquity_step_deg: 10, azimuth_step_deg: 30, grid: {kind: latlon, n_lon: 24, n_lat: 12}}
+    search: {period_range_h: [12, 200], obliquity_step_deg: 10, azimuth_step_deg: 30, grid: {kind: latlon, n_lon: 24, n_lat: 12}}
 scene:
   body: earth
   brdf: {model: lambert}

@@ -481,7 +481,12 @@ def table(results, runs):
     from .tables import TableError, results_table, runs_table
 
     try:
-        click.echo("".join(runs_table(r) for r in results) if runs else results_table(results))
+        results = list(dict.fromkeys(results))  # a folder named twice is one table row
+        if runs and len(results) > 1:  # each folder's runs have columns of their own
+            text = "\n".join(f"### {r}\n\n{runs_table(r)}" for r in results)
+        else:
+            text = "".join(runs_table(r) for r in results) if runs else results_table(results)
+        click.echo(text)
     except TableError as e:
         _fail(str(e))
     except OSError as e:

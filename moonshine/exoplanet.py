@@ -33,6 +33,7 @@ Light travel time across the orbit (at most ``2 a / c``, 17 min at 1 AU) is igno
 the simulation and the reconstruction use the same geometry.
 """
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -249,9 +250,18 @@ def periodogram(t_jd, y, sigma, period_range_h=(4.0, 200.0), oversample=10, nter
     nyquist = 0.5 / np.median(np.diff(np.sort(t)))
     f_lo = 24.0 / period_range_h[1]
     f_hi = min(24.0 / period_range_h[0], nyquist / nterms)
+    shortest = 24.0 * nterms / nyquist  # h: the shortest period whose harmonics do not alias
     if f_hi <= f_lo:
-        raise ValueError(f"the cadence cannot sample periods {period_range_h[0]:g}-"
-                         f"{period_range_h[1]:g} h (Nyquist {24 / nyquist:.3g} h)")
+        raise ValueError(f"target.spin.search.period_range_h: {period_range_h[0]:g}-"
+                         f"{period_range_h[1]:g} h is shorter than this cadence can sample "
+                         f"(from {shortest:.3g} h: {nterms} harmonics under the Nyquist "
+                         f"period {24 / nyquist:.3g} h); observe more often or search longer "
+                         "periods")
+    if f_hi < 24.0 / period_range_h[0]:
+        warnings.warn(f"target.spin.search.period_range_h: this cadence samples periods "
+                      f"from {shortest:.3g} h only, so the spin search covers "
+                      f"{shortest:.3g}-{period_range_h[1]:g} h, not from "
+                      f"{period_range_h[0]:g} h", stacklevel=2)
     freq = np.arange(f_lo, f_hi, 1.0 / (oversample * span))
     power = LombScargle(t, y, dy, nterms=nterms).power(freq)
     return freq, power
@@ -444,6 +454,12 @@ def estimate_spin(t_jd, y, sigma, orbit, template, grid, radius_km, brdf,
     candidates = [f for f in (f_peak / 2, f_peak, 2 * f_peak) if freq[0] <= f <= freq[-1]]
     harmonic_ev = [max(score(f, eps, phi) for eps, phi in probe) for f in candidates]
     f_app = candidates[int(np.argmax(harmonic_ev))]
+    edge = 2.0 * (freq[1] - freq[0]) if len(freq) > 1 else 0.0  # two grid steps
+    if f_app - freq[0] < edge or freq[-1] - f_app < edge:
+        warnings.warn(f"the light curve's period {24.0 / f_app:.4g} h is at the edge of the "
+                      f"periods searched ({24.0 / freq[-1]:.3g}-{24.0 / freq[0]:.4g} h): the "
+                      "spin may lie outside them (target.spin.search.period_range_h)",
+                      stacklevel=2)
 
     obliquities = np.arange(0.0, 180.0 + 1e-9, obliquity_step_deg)
     azimuths = np.arange(0.0, 360.0 - 1e-9, azimuth_step_deg)

@@ -443,6 +443,8 @@ def comparison_table(runs):
     budget of nights, a note that the designs then differ in their numbers of times."""
     head = ("| design | observations | mean posterior std | PSNR (dB) | r | SSIM |\n"
             "|---|---|---|---|---|---|\n")
+    if any(r["variant"] == "random" for r in runs):
+        head = "Random draws: mean +- standard deviation over the draws.\n\n" + head
     counts = {r["n_observations"] for r in runs}
     if runs and runs[0].get("unit") == "nights" and len(counts) > 1:
         head = ("A budget of nights: each design observes every time of its nights, so the "

@@ -118,6 +118,7 @@ def runs_table(results_dir, keys=("variant", "sampling", "n", "noise_psnr_db", "
         raise TableError(f"{path}: no run with a psnr_db (neither in runs nor at the top "
                          "level)")
     present = [k for k in keys if any(k in r for r in runs)] + ["psnr_db", "pearson_r"]
+    present += [k for k in ("ssim", "mean_posterior_std") if any(k in r for r in runs)]
     present += [k for k in ("std_calibration.within_1_std", "std_calibration.within_2_std",
                             "std_calibration.rms_z")
                 if any(_get(r, k) is not None for r in runs)]

@@ -143,6 +143,21 @@ def test_table_of_metrics(tmp_path):
         "| 3 | 1.000 | 0.500 | 0.250 | 0.500 | 4 |"]
 
 
+def test_table_of_runs_of_several_folders_heads_each(tmp_path):
+    """Each folder's runs have their own columns: a heading per folder, once each."""
+    for name, run in (("a", '{"n": 3, "psnr_db": 1.0, "pearson_r": 0.5}'),
+                      ("b", '{"variant": "planned", "psnr_db": 2.0, "pearson_r": 0.25, '
+                            '"ssim": 0.125, "mean_posterior_std": 0.5}')):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "metrics.json").write_text(f'{{"runs": [{run}]}}')
+    r = run_cli("table", "--runs", "a", "b", "a", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    parts = r.stdout.split("\n\n")
+    assert [parts[0], parts[2]] == ["### a", "### b"] and len(parts) == 5, r.stdout
+    assert parts[3] == ("| variant | psnr_db | pearson_r | ssim | mean_posterior_std |\n"
+                        "|---|---|---|---|---|\n| planned | 2.000 | 0.250 | 0.125 | 0.500 |")
+
+
 def test_quiet_dask_local_keeps_stderr_empty(tmp_path):
     """distributed logs every scheduler, nanny and worker event at INFO."""
     r = run_cli("simulate", CI, "--until", "transfer", "--cache-dir", tmp_path / "c",
