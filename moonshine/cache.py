@@ -19,6 +19,7 @@ import json
 import logging
 import os
 import secrets
+import shutil
 import time
 from pathlib import Path
 
@@ -51,6 +52,19 @@ def new_temporary(folder, prefix, suffix="", folder_too=False):
 
 class CacheError(OSError):
     """The cache directory cannot be used (read-only, full, not a directory)."""
+
+
+def check_free_space(path, n_bytes, what):
+    """Refuse, as a :class:`CacheError`, to write ``n_bytes`` of ``what`` beside ``path``
+    on a file system that cannot hold them (with 5% and 16 MiB to spare)."""
+    folder = Path(path)
+    while not folder.is_dir() and folder != folder.parent:  # the file system it would be on
+        folder = folder.parent
+    free = shutil.disk_usage(folder).free
+    need = 1.05 * n_bytes + 16 * 2**20
+    if free < need:
+        raise CacheError(f"{folder}: {free / 1e6:.1f} MB free, {what} needs about "
+                         f"{need / 1e6:.1f} MB; free some space or choose another folder")
 
 
 def canonical(obj):
@@ -119,6 +133,9 @@ class Cache:
         """
         final = self.path(stage, key)
         with self.lock(stage, key):
+            # A killed run's temporary file of this key: whoever writes one holds the lock.
+            for stale in final.parent.glob(f".{key[:16]}.*.tmp"):
+                stale.unlink(missing_ok=True)
             if not force:
                 status = self.status(stage, key)
                 if status == "hit":
@@ -149,6 +166,12 @@ class Cache:
                 Path(tmp).unlink(missing_ok=True)
                 if e.errno in (28, 30, 13):  # ENOSPC, EROFS, EACCES
                     raise CacheError(f"cannot write {final}: {e.strerror}") from None
+                raise
+            except RuntimeError:  # HDF5 reports a full disk as a failed file operation
+                Path(tmp).unlink(missing_ok=True)
+                if shutil.disk_usage(final.parent).free < 16 * 2**20:
+                    raise CacheError(f"cannot write {final}: no space left on the device")\
+                        from None
                 raise
             except BaseException:
                 Path(tmp).unlink(missing_ok=True)

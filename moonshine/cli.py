@@ -245,6 +245,10 @@ def _cache_dir(ctx, param, value):
         _fail(f"--cache-dir: {value!r} must name a cache directory, e.g. .cache/moonshine")
     if Path(value).exists() and not Path(value).is_dir():
         _fail(f"--cache-dir: {value!r} is a file, not a cache directory")
+    try:
+        Path(value).resolve()
+    except (RuntimeError, OSError) as e:  # a symbolic link loop: RuntimeError until 3.13
+        _fail(f"--cache-dir: {value!r} cannot be followed ({e})")
     return value
 
 

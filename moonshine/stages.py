@@ -7,6 +7,7 @@ surface pilot and cloud covariance of the marginalized solve, the uniform fit, a
 publication of results (figures, FITS, ``metrics.json``).
 """
 
+import contextlib
 import json
 from concurrent.futures import ThreadPoolExecutor
 
@@ -112,6 +113,12 @@ ROW_CHUNK = 1024
 
 
 def _create_A(out, n_rows, n_pix, dtype):
+    """The transfer matrix's dataset in the stage file ``out``, once the disk is known to
+    hold it: HDF5 writing into a full disk fails with tracebacks, or a crash."""
+    from .cache import check_free_space
+
+    check_free_space(out.filename, n_rows * n_pix * np.dtype(dtype).itemsize,
+                     f"the transfer matrix ({n_rows} x {n_pix})")
     chunk_rows = max(1, min(n_rows, max(1, 2**21 // max(n_pix, 1))))
     return out.create_dataset("A", shape=(n_rows, n_pix), dtype=dtype,
                               chunks=(chunk_rows, n_pix) if n_rows else None)
@@ -1112,30 +1119,51 @@ def publish(final, build, experiment, entries=RESULT_ENTRIES, field="output.dir"
     import shutil
     from pathlib import Path
 
-    from .cache import new_temporary
+    from .cache import check_free_space, new_temporary
 
     final = Path(final)
     check_replaceable(final, experiment, entries=entries, field=field)
     try:
+        check_free_space(final.parent, RESULT_BYTES, "a results folder")
         final.parent.mkdir(parents=True, exist_ok=True)
         tmp = new_temporary(final.parent, f".{final.name}.", folder_too=True)
     except OSError as e:  # e.g. a read-only or virtual file system
         raise ValueError(f"{field}: cannot write {final}: {e.strerror or e}") from None
+    old, moved = final.with_name(f".{final.name}.old"), False
     try:
         (tmp / "figures").mkdir()
         metrics = {"experiment": experiment, **build(tmp)}
         if not any((tmp / "figures").iterdir()):  # output.figures: false
             (tmp / "figures").rmdir()
         (tmp / "metrics.json").write_text(json.dumps(_json_safe(metrics), indent=2))
-        old = final.with_name(f".{final.name}.old")
         if final.exists():
-            shutil.rmtree(old, ignore_errors=True)
+            _remove(old)
             final.rename(old)
+            moved = True
         tmp.rename(final)
-        shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
+        _remove(old)
+    except BaseException as e:
+        if moved and not final.exists():  # stopped between the two renames: the old back
+            with contextlib.suppress(OSError):
+                old.rename(final)
         shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(e, OSError):  # a disk filled or a folder changed under the run
+            raise ValueError(f"{field}: cannot write {final}: {e.strerror or e}") from None
         raise
+
+
+#: Room a results folder needs, bytes: its figures and maps (3.5 MB for mars-sim's).
+RESULT_BYTES = 8 * 2**20
+
+
+def _remove(path):
+    """Remove ``path``, a folder, a file or a link, if it is there."""
+    import shutil
+
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    elif path.exists() or path.is_symlink():
+        path.unlink()
 
 
 # --- sculpture ----------------------------------------------------------------------

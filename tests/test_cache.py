@@ -149,3 +149,34 @@ def test_unusable_cache_dir_is_a_clear_error(tmp_path):
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert "cache directory" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "results").exists()
+
+
+def test_a_disk_too_full_for_a_stage_is_refused_in_words(tmp_path, monkeypatch):
+    """The free space is checked before HDF5 writes into a full disk (which fails with
+    tracebacks, or crashes): 1 MB free against 8 MB of transfer matrix and 16 MiB spare."""
+    import shutil
+    from collections import namedtuple
+
+    from moonshine.cache import check_free_space
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**9, 10**9 - 10**6, 10**6))
+    with pytest.raises(CacheError, match=r": 1.0 MB free, the transfer matrix needs about "
+                                         r"25.2 MB; free some space"):
+        check_free_space(tmp_path, 8 * 10**6, "the transfer matrix")
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**9, 0, 10**9))
+    check_free_space(tmp_path, 8 * 10**6, "the transfer matrix")
+
+
+def test_a_killed_runs_temporary_file_is_removed_by_the_next(tmp_path):
+    """A SIGKILL leaves ``.<key>.<hex>.tmp``; the next writer of that key, holding its
+    lock, removes it (another key's is left to its own writer)."""
+    cache = Cache(tmp_path)
+    key, other = "a" * 64, "b" * 64
+    folder = tmp_path / "s"
+    folder.mkdir()
+    (folder / f".{key[:16]}.1234abcd.tmp").write_bytes(b"x" * 100)
+    (folder / f".{other[:16]}.1234abcd.tmp").write_bytes(b"x")
+    cache.get_or_compute("s", key, {}, lambda f: f.create_dataset("x", data=[1]))
+    assert sorted(p.name for p in folder.iterdir()) == [
+        f".{other[:16]}.1234abcd.tmp", f"{key[:16]}.h5", f"{key[:16]}.lock"]

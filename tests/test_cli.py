@@ -392,13 +392,16 @@ def test_earthshine_refuses_a_scene_brdf_its_kernel_ignores(tmp_path):
 @pytest.mark.parametrize("value, message", [
     ("", "--cache-dir: '' must name a cache directory"),
     ("afile", "--cache-dir: 'afile' is a file, not a cache directory"),
+    ("loop1", "--cache-dir: 'loop1' cannot be followed"),
 ])
 @pytest.mark.parametrize("command", ["run", "stages"])
 def test_cache_dir_must_be_a_folder(tmp_path, command, value, message):
     (tmp_path / "afile").write_text("x")
+    (tmp_path / "loop1").symlink_to("loop2")
+    (tmp_path / "loop2").symlink_to("loop1")
     r = run_cli(command, CI, "--cache-dir", value, cwd=tmp_path)
     assert message in _one_line_error(r)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]  # nothing written
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "loop1", "loop2"]
 
 
 def test_a_refused_default_results_folder_is_not_called_output_dir(tmp_path):

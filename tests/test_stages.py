@@ -268,3 +268,43 @@ def test_score_regions_by_hand():
     assert m["hemispheres"]["east"]["psnr_db"] == np.inf
     assert m["psnr_db"] == pytest.approx(20.0 + 10 * np.log10(11 / 4))
     assert m["all_pixels"]["psnr_db"] == pytest.approx(20.0 + 10 * np.log10(12 / 5))
+
+
+def test_publish_interrupted_between_its_renames_puts_the_old_result_back(tmp_path,
+                                                                           monkeypatch):
+    """The previous result is renamed aside before the new one takes its place: a stop
+    between the two renames restores it rather than leave no result."""
+    from pathlib import Path
+
+    from moonshine.stages import publish
+
+    folder = tmp_path / "results" / "t"
+    publish(folder, lambda tmp: {"psnr_db": 1.0}, "t")
+    real, calls = Path.rename, []
+
+    def rename(self, target):
+        calls.append(target)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(self, target)
+
+    monkeypatch.setattr(Path, "rename", rename)
+    with pytest.raises(KeyboardInterrupt):
+        publish(folder, lambda tmp: {"psnr_db": 2.0}, "t")
+    monkeypatch.undo()
+    assert json.loads((folder / "metrics.json").read_text())["psnr_db"] == 1.0
+    assert sorted(p.name for p in folder.parent.iterdir()) == ["t"]
+
+
+def test_publish_onto_a_full_disk_is_one_line(tmp_path, monkeypatch):
+    import shutil
+    from collections import namedtuple
+
+    from moonshine.stages import publish
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**9, 10**9, 10**6))
+    with pytest.raises(ValueError, match=r"^output.dir: cannot write .*t: .*1.0 MB free, a "
+                                         r"results folder needs about"):
+        publish(tmp_path / "results" / "t", lambda tmp: {"psnr_db": 1.0}, "t")
+    assert not (tmp_path / "results").exists() or not any((tmp_path / "results").iterdir())
