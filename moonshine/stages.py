@@ -76,7 +76,8 @@ def observability_summary(attrs):
     """``N observable on M nights (word count, ...)`` from an observability file's attrs."""
     counts = ", ".join(f"{k[2:]} {attrs[k]}" for k in attrs
                        if k.startswith("n_") and k != "n_nights")
-    return f"{attrs['n_observable']} observable on {attrs['n_nights']} nights ({counts})"
+    n = int(attrs["n_nights"])
+    return f"{attrs['n_observable']} observable on {n} night{'' if n == 1 else 's'} ({counts})"
 
 
 @stage("observability", "2", upstream=("ephemeris",), sections=("observability", "time"))

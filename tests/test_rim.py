@@ -373,3 +373,12 @@ def test_rim_stages_built_on_generic_ones_carry_their_versions(monkeypatch):
     monkeypatch.setitem(pipeline.STAGES, (None, "observe"),
                         pipeline.Stage("observe", "99", (), (), None))
     assert pipeline.extends("observe", "2") == "99.2"
+
+
+def test_lines_deeper_than_the_moons_radius_are_refused_by_name(fig3_instant):
+    """55 points of 30" reach 1,650" in from the limb: past the centre of a Moon whose
+    apparent radius at the Fig. 3 instant is 15-17' (900-1,000"; the Moon spans 29-34')."""
+    with pytest.raises(ValueError, match=r'target.sample_points: 55 points x 30" reach 1650" '
+                                         r"inside the limb, past the Moon's centre \(its "
+                                         r'apparent radius is 9\d\d" then\)'):
+        _samples(fig3_instant, lines=4, points=55, resolution_arcsec=30.0)

@@ -280,6 +280,12 @@ def rim_samples(sun_km, moon_km, observer_km, lines=45, points=55, resolution_ar
     depth = np.arange(points) * res
     grid = ((np.arange(subsamples) + 0.5) / subsamples - 0.5) * res
     offsets = np.stack(np.meshgrid(grid, grid, indexing="ij"), -1).reshape(-1, 2)
+    if points * res >= frame["radius_rad"]:  # lines would cross the disk's centre
+        raise ValueError(
+            f"target.sample_points: {points} points x {float(resolution_arcsec):g}\" reach "
+            f"{points * float(resolution_arcsec):.0f}\" inside the limb, past the Moon's "
+            f"centre (its apparent radius is {frame['radius_rad'] / ARCSEC_RAD:.0f}\" then); "
+            "use fewer points or a finer resolution_arcsec")
     cap = math.radians(90.0 - float(cusp_margin_deg))
     hi = min(cap, _dark_limit(frame, +1.0, depth, offsets, sun_km, moon_km, observer_km))
     lo = -min(cap, _dark_limit(frame, -1.0, depth, offsets, sun_km, moon_km, observer_km))
