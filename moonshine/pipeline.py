@@ -8,6 +8,7 @@ into ``out``, an open HDF5 file that the cache moves into place once complete.
 import json
 import logging
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -191,11 +192,24 @@ def plan_dir(exp):
 
 
 def report_status(exp, key):
+    """``'hit'`` if the results folder holds this key's report, ``'corrupt'`` if it does
+    but one of its HDF5 files no longer opens or its figures folder is gone (a damaged
+    folder is rebuilt, not reported as finished), else ``'miss'``."""
+    folder = results_dir(exp)
     try:
-        data = json.loads((results_dir(exp) / "metrics.json").read_text())
+        data = json.loads((folder / "metrics.json").read_text())
     except (OSError, ValueError):
         return "miss"
-    return "hit" if isinstance(data, dict) and data.get("report_key") == key else "miss"
+    if not (isinstance(data, dict) and data.get("report_key") == key):
+        return "miss"
+    if exp.output.figures and not (folder / "figures").is_dir():
+        return "corrupt"
+    for path in folder.glob("*.h5"):
+        try:
+            h5py.File(path, "r").close()
+        except OSError:
+            return "corrupt"
+    return "hit"
 
 
 def check_inputs(exp):
@@ -251,7 +265,12 @@ def run(exp, cache_dir, until=None, force=False, progress=None, summary=None, ex
             if name in RESULT_STAGES:
                 # The key's lock also serializes concurrent runs writing one results folder.
                 with cache.lock(name, row["key"]):
-                    computed = force or report_status(exp, row["key"]) != "hit"
+                    status = report_status(exp, row["key"])
+                    if status == "corrupt" and not force:
+                        warnings.warn(f"{results_dir(exp)} is damaged (an HDF5 file that "
+                                      "does not open, or no figures): rebuilding it",
+                                      stacklevel=2)
+                    computed = force or status != "hit"
                     if computed:
                         st.run(ctx, None)
                 path = row["path"]

@@ -6,6 +6,7 @@ deliberately with ``python -m tests.test_pipeline --update``.
 """
 
 import json
+import shutil
 import sys
 
 import h5py
@@ -305,3 +306,24 @@ if __name__ == "__main__" and "--update" in sys.argv:
         m = json.loads((Path(d) / "results" / "ci-small" / "metrics.json").read_text())
     BASELINE.write_text(json.dumps({k: m[k] for k in EXACT + tuple(TOLERANCE)}, indent=2) + "\n")
     print(f"wrote {BASELINE}")
+
+
+def test_a_damaged_results_folder_is_rebuilt_not_reported_finished(ci_run, tmp_path):
+    """metrics.json names the report's key, but a truncated reconstruction.h5 or a
+    removed figures folder make the folder 'corrupt': the next run rebuilds it, saying so."""
+    work, first, _ = ci_run
+    assert first.returncode == 0, first.stderr
+    run = lambda *a: run_cli(*a, CONFIG, "--cache-dir", work / "cache", cwd=tmp_path)  # noqa: E731
+    assert run("run", "--quiet").returncode == 0  # the cached stages, a report of its own
+    h5 = tmp_path / "results" / "ci-small" / "reconstruction.h5"
+    expected = json.loads(h5.with_name("metrics.json").read_text())
+    h5.write_bytes(h5.read_bytes()[: h5.stat().st_size // 2])
+    report_line = next(x for x in run("stages").stdout.splitlines() if x.startswith("report"))
+    assert report_line.split()[1] == "corrupt", report_line
+    r = run("run")
+    assert r.returncode == 0 and "is damaged (an HDF5 file that does not open" in r.stderr
+    h5py.File(h5, "r").close()
+    again = json.loads(h5.with_name("metrics.json").read_text())
+    assert again["psnr_db"] == expected["psnr_db"]
+    shutil.rmtree(h5.with_name("figures"))
+    assert "is damaged" in run("run").stderr and h5.with_name("figures").is_dir()
