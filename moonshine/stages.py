@@ -1142,7 +1142,6 @@ def publish(final, build, experiment, entries=RESULT_ENTRIES, field="output.dir"
             final.rename(old)
             moved = True
         tmp.rename(final)
-        _remove(old)
     except BaseException as e:
         if moved and not final.exists():  # stopped between the two renames: the old back
             with contextlib.suppress(OSError):
@@ -1151,6 +1150,8 @@ def publish(final, build, experiment, entries=RESULT_ENTRIES, field="output.dir"
         if isinstance(e, OSError):  # a disk filled or a folder changed under the run
             raise ValueError(f"{field}: cannot write {final}: {e.strerror or e}") from None
         raise
+    with contextlib.suppress(OSError):  # published: the previous result is only clutter
+        _remove(old)
 
 
 #: Room a results folder needs, bytes: its figures and maps (3.5 MB for mars-sim's).
