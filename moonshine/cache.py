@@ -67,6 +67,12 @@ def check_free_space(path, n_bytes, what):
                          f"{need / 1e6:.1f} MB; free some space or choose another folder")
 
 
+def file_sha256(path):
+    """sha256 hex digest of a file's bytes."""
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
 def canonical(obj):
     """Canonical JSON text: sorted keys, no spaces."""
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)

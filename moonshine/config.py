@@ -1095,6 +1095,10 @@ def _unread_settings(exp):
     if extra:
         return (f"target.{extra[0]}: the planet kind does not read it (the planet's BRDF is "
                 "scene.brdf; target.brdf and target.sample_points are the Moon's)")
+    spin = exp.target.spin
+    if spin is not None and spin.known and "search" in _given(spin):
+        return ("target.spin.search: a known spin (target.spin.known: true) is not searched "
+                "for; remove search, or set known: false")
     return None
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import h5py
 
-from .cache import Cache, stage_key
+from .cache import Cache, file_sha256, stage_key
 
 log = logging.getLogger("moonshine")
 
@@ -193,8 +193,8 @@ def plan_dir(exp):
 
 def report_status(exp, key):
     """``'hit'`` if the results folder holds this key's report, ``'corrupt'`` if it does
-    but one of its HDF5 files no longer opens or its figures folder is gone (a damaged
-    folder is rebuilt, not reported as finished), else ``'miss'``."""
+    but is damaged (:func:`damaged_output`; it is rebuilt, not reported finished), else
+    ``'miss'``."""
     folder = results_dir(exp)
     try:
         data = json.loads((folder / "metrics.json").read_text())
@@ -202,14 +202,22 @@ def report_status(exp, key):
         return "miss"
     if not (isinstance(data, dict) and data.get("report_key") == key):
         return "miss"
-    if exp.output.figures and not (folder / "figures").is_dir():
-        return "corrupt"
-    for path in folder.glob("*.h5"):
+    return "corrupt" if damaged_output(folder, data) else "hit"
+
+
+def damaged_output(folder, metrics):
+    """The first file of a results folder that is gone or changed since its ``metrics``
+    listed it in ``outputs_sha256``, in words, or None."""
+    sums = metrics.get("outputs_sha256")
+    if not isinstance(sums, dict):
+        return "metrics.json lists no outputs_sha256"
+    for name, digest in sums.items():
         try:
-            h5py.File(path, "r").close()
+            if file_sha256(folder / name) != digest:
+                return f"{name} changed since it was written"
         except OSError:
-            return "corrupt"
-    return "hit"
+            return f"{name} is missing"
+    return None
 
 
 def check_inputs(exp):
@@ -267,8 +275,10 @@ def run(exp, cache_dir, until=None, force=False, progress=None, summary=None, ex
                 with cache.lock(name, row["key"]):
                     status = report_status(exp, row["key"])
                     if status == "corrupt" and not force:
-                        warnings.warn(f"{results_dir(exp)} is damaged (an HDF5 file that "
-                                      "does not open, or no figures): rebuilding it",
+                        folder = results_dir(exp)
+                        why = damaged_output(folder, json.loads(
+                            (folder / "metrics.json").read_text()))
+                        warnings.warn(f"{folder} is damaged ({why}): rebuilding it",
                                       stacklevel=2)
                     computed = force or status != "hit"
                     if computed:

@@ -665,7 +665,7 @@ def _tables(folder, runs):
     (folder / "runs.md").write_text("\n".join(md) + "\n")
 
 
-@stage("report", "14", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
+@stage("report", "15", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
                                  "reconstruct"), sections=("output",), kinds=KIND)
 def planet_report_stage(ctx, out):
     import time

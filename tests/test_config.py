@@ -183,6 +183,11 @@ BAD = [
         kind="planet", target={"body": "mars", "brdf": {"model": "minnaert"}},
         scene={"body": "mars", "brdf": {"model": "minnaert"}, "truth": {"uniform": 0.25}}),
      "target.brdf: the planet kind does not read it (the planet's BRDF is scene.brdf"),
+    ("a search for a known spin", lambda d: d.update(
+        kind="planet", target={"body": "earth", "spin": {
+            "period_h": 24, "search": {"period_range_h": [12, 48]}},
+            "orbit": {"period_days": 365, "periastron_time": "2010-01-01T00:00:00Z"}}),
+     "target.spin.search: a known spin (target.spin.known: true) is not searched for"),
     ("a uniform sampling twice", lambda d: d.update(
         kind="planet", target={"body": "mars", "sampling": [
             {"kind": "uniform", "n": 10}, {"kind": "uniform", "n": 10, "seed": 5}]},

@@ -309,8 +309,9 @@ if __name__ == "__main__" and "--update" in sys.argv:
 
 
 def test_a_damaged_results_folder_is_rebuilt_not_reported_finished(ci_run, tmp_path):
-    """metrics.json names the report's key, but a truncated reconstruction.h5 or a
-    removed figures folder make the folder 'corrupt': the next run rebuilds it, saying so."""
+    """metrics.json names the report's key, but a truncated reconstruction.h5, one figure
+    removed, or the figures folder removed make the folder 'corrupt' (by its
+    outputs_sha256): the next run rebuilds it, saying so."""
     work, first, _ = ci_run
     assert first.returncode == 0, first.stderr
     run = lambda *a: run_cli(*a, CONFIG, "--cache-dir", work / "cache", cwd=tmp_path)  # noqa: E731
@@ -321,9 +322,13 @@ def test_a_damaged_results_folder_is_rebuilt_not_reported_finished(ci_run, tmp_p
     report_line = next(x for x in run("stages").stdout.splitlines() if x.startswith("report"))
     assert report_line.split()[1] == "corrupt", report_line
     r = run("run")
-    assert r.returncode == 0 and "is damaged (an HDF5 file that does not open" in r.stderr
+    assert r.returncode == 0 and "is damaged (reconstruction.h5 changed since" in r.stderr
     h5py.File(h5, "r").close()
     again = json.loads(h5.with_name("metrics.json").read_text())
     assert again["psnr_db"] == expected["psnr_db"]
+    assert "figures/maps.png" in again["outputs_sha256"]
+    (h5.parent / "figures" / "maps.png").unlink()
+    assert "is damaged (figures/maps.png is missing)" in run("run").stderr
+    assert (h5.parent / "figures" / "maps.png").stat().st_size > 0
     shutil.rmtree(h5.with_name("figures"))
     assert "is damaged" in run("run").stderr and h5.with_name("figures").is_dir()

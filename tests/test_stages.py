@@ -246,6 +246,23 @@ def test_fits_maps_place_each_pixel_at_its_longitude_and_latitude(tmp_path):
                                                          "x_true.fits"]
 
 
+def test_fits_of_an_exoplanet_twin_claim_no_solar_system_frame(tmp_path):
+    """An Earth twin spins its own way: its map is a generic WCSLIB longitude-latitude pair
+    that astropy maps to no body's frame, not the Earth's."""
+    from astropy.io import fits
+    from astropy.wcs import WCS
+    from astropy.wcs.utils import wcs_to_celestial_frame
+
+    grid = LatLonGrid(n_lon=12, n_lat=6)
+    write_fits_maps(tmp_path, grid, *np.ones((3, 1, grid.n_pix)), ["gray"], "earth", twin=True)
+    header = fits.getheader(tmp_path / "x_hat.fits")
+    assert header["OBJECT"] == "exoplanet twin of Earth"
+    w = WCS(header).celestial
+    assert (w.wcs.lng, w.wcs.lat) == (0, 1)
+    with pytest.raises(ValueError):
+        wcs_to_celestial_frame(w)
+
+
 def test_score_regions_by_hand():
     """On 30-deg columns (centres -165, -135, ..., 165 E) the Americas (-170..-30 E) are the
     five columns -165..-45 and Africa-Eurasia (-20..150 E) the six -15..135.  An error of
