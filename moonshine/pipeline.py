@@ -61,10 +61,39 @@ class Stage:
     run: object
 
     def fields(self, exp):
-        data = {s: exp.section(s) for s in self.sections}
+        data = section_fields(exp, self.sections)
         data["kind"] = exp.kind
         data["target_body"] = exp.target.body
         return data
+
+
+def section_fields(exp, sections):
+    """The config ``sections`` a stage key hashes, and the contents of the files they name
+    (:func:`input_files_sha256`)."""
+    data = {s: exp.section(s) for s in sections}
+    files = input_files_sha256(exp, sections)
+    if files:  # only then: the keys of stages that read no file stay as they were
+        data["files_sha256"] = files
+    return data
+
+
+def input_files_sha256(exp, sections):
+    """``{field: sha256}`` of the input files named in the config ``sections``
+    (``time.times_file``, ``scene.truth.file``): a stage's key follows their contents, not
+    just their names.  ``'unreadable'`` for a file that cannot be read (the stage says
+    why)."""
+    named = {}
+    if "time" in sections and exp.time is not None and exp.time.times_file is not None:
+        named["time.times_file"] = exp.time.times_file
+    if "scene" in sections and exp.kind != "sculpture" and exp.scene.truth.file is not None:
+        named["scene.truth.file"] = exp.scene.truth.file
+    digests = {}
+    for field, name in named.items():
+        try:
+            digests[field] = file_sha256(exp._base_dir / name)
+        except OSError:
+            digests[field] = "unreadable"
+    return digests
 
 
 STAGES = {}

@@ -33,7 +33,7 @@ from . import exoplanet as X
 from . import stages as S
 from . import stages_planet as P
 from .constants import RADIUS_KM
-from .pipeline import STAGES, Stage, folder_field
+from .pipeline import STAGES, Stage, folder_field, section_fields
 
 KIND = "planet"
 
@@ -84,7 +84,7 @@ class _Switch(Stage):
     def fields(self, exp):
         if not is_exoplanet(exp):
             return self.base.fields(exp)
-        data = {s: exp.section(s) for s in self.exo_sections}
+        data = section_fields(exp, self.exo_sections)
         data.update(kind=exp.kind, target_body=exp.target.body, exoplanet=True)
         return data
 

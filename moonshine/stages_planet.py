@@ -22,7 +22,10 @@ publishing of results).
   the file's values and uncertainties (``observations.simulate`` replaces the values by
   a simulation with the file's relative uncertainties).  Simulated data are stored per
   entry (``y_runs``, levels x bands x rows, split by ``entry_offsets``) with
-  ``sigma_runs``: the reconstruction reads only these, never the clean signal.
+  ``sigma_runs``: the reconstruction reads only these, never the clean signal.  ``y``
+  (bands x observations) and ``sigma`` (per band) are the first entry's at the first
+  level; from a file, ``y_obs`` and ``sigma_obs`` (bands x rows of A, NaN where a band
+  was not measured), also as ``y`` and ``sigma``.
 * ``reconstruct``: one reconstruction per run (sampling x realization x noise level) and
   band, from normal equations accumulated over that band's rows, whitened by each row's
   sigma.
@@ -344,7 +347,7 @@ _scene = STAGES[(None, "scene")]
 stage("scene", extends("scene", "1"), _scene.upstream, _scene.sections, KIND)(_scene.run)
 
 
-@stage("observe", "4", upstream=("ephemeris", "transfer", "scene"),
+@stage("observe", "5", upstream=("ephemeris", "transfer", "scene"),
        sections=("noise", "observations"), kinds=KIND)
 def planet_observe_stage(ctx, out):
     exp = ctx.exp
@@ -378,6 +381,9 @@ def planet_observe_stage(ctx, out):
             axis=2) if rows else np.zeros((len(levels), n_bands, 0))
         out["entry_offsets"] = tr["sampling_offsets"][:]
         out["sigma_runs"] = sigma  # (entries, levels, bands)
+        # DESIGN.md's names, as the other kinds': the first entry at the first level.
+        out["y"] = out["y_runs"][0, :, :len(rows[0])] if rows else np.zeros((n_bands, 0))
+        out["sigma"] = sigma[0, 0] if rows else np.zeros(n_bands)
         out.attrs["mode"] = "simulated"
         out.attrs["psnr_db"] = levels
         out.attrs["realizations"] = n_real
@@ -410,6 +416,7 @@ def planet_observe_stage(ctx, out):
         sig[band[use], row[use]] = eph["phot_sigma"][:][use]
     out["y_obs"] = y
     out["sigma_obs"] = sig
+    out["y"], out["sigma"] = out["y_obs"], out["sigma_obs"]  # hard links: DESIGN.md's names
     line = np.full((n_bands, n_rows), -1, np.int64)
     line[band[use], row[use]] = lines[use]
     suspects = [f"{observations_path(exp).name}:{line[b, r]}: band {exp.scene.bands[b]}'s "

@@ -332,3 +332,35 @@ def test_a_damaged_results_folder_is_rebuilt_not_reported_finished(ci_run, tmp_p
     assert (h5.parent / "figures" / "maps.png").stat().st_size > 0
     shutil.rmtree(h5.with_name("figures"))
     assert "is damaged" in run("run").stderr and h5.with_name("figures").is_dir()
+
+
+def test_stage_keys_follow_the_contents_of_the_files_a_config_names(tmp_path):
+    """Editing a times file or a truth image under the same name is a new experiment:
+    the stages that read it (ephemeris, scene) and those downstream get new keys, the
+    others keep theirs."""
+    import yaml
+    from PIL import Image
+
+    from moonshine.cache import Cache
+    from moonshine.config import load
+    from moonshine.pipeline import plan
+
+    (tmp_path / "times.txt").write_text("2010-02-20T01:00:00Z\n2010-02-20T02:00:00Z\n")
+    Image.new("L", (24, 12), 80).save(tmp_path / "truth.png")
+    (tmp_path / "exp.yaml").write_text(yaml.safe_dump({
+        "name": "t", "kind": "earthshine", "observer": {"site": "boston"},
+        "time": {"times_file": "times.txt"}, "grid": {"kind": "latlon", "n_lon": 12, "n_lat": 6},
+        "scene": {"truth": {"file": "truth.png"}}}))
+
+    def keys():
+        return {r["name"]: r["key"] for r in plan(load(tmp_path / "exp.yaml"), Cache(tmp_path))}
+
+    first = keys()
+    assert keys() == first
+    Image.new("L", (24, 12), 200).save(tmp_path / "truth.png")
+    second = keys()
+    assert [s for s in first if first[s] != second[s]] == ["scene", "observe", "reconstruct",
+                                                          "report"]
+    (tmp_path / "times.txt").write_text("2010-02-20T01:00:00Z\n")
+    third = keys()
+    assert all(third[s] != second[s] for s in first)

@@ -273,6 +273,7 @@ def test_photometry_file_through_the_kind(tmp_path, astropy_de421):
         summary = json.loads(eph.attrs["photometry"])
         boston_kept = bool(obs["mask"][:][-1])  # instants are time-sorted: Boston is last
         y = ob["y_obs"][:]
+        assert ob["y"] == ob["y_obs"] and ob["sigma"] == ob["sigma_obs"]  # DESIGN.md's names
         n_used = rc["n_used"][0].tolist()
         assert np.all(np.isfinite(rc["x_hat"][:]))
     assert (summary["n_bad"], summary["n_missing"], summary["n_outside_window"],
@@ -435,6 +436,9 @@ def test_moonshine_run_small_planet_config(tmp_path):
             y = o["y_runs"][0, 0, off[k]:off[k + 1]]
             fit = A[rows[off[k]:off[k + 1]]] @ r["x_hat_runs"][k, 0]
             assert 0.1 < np.mean(((fit - y) / o["sigma_runs"][k, 0, 0]) ** 2) < 1.0
+        # DESIGN.md's y (bands x observations) and sigma (per band): the first run's.
+        assert np.array_equal(o["y"][:], o["y_runs"][0, :, :off[1]])
+        assert np.array_equal(o["sigma"][:], o["sigma_runs"][0, 0])
 
 
 def test_realizations_report_the_mean_and_spread_of_repeats(tmp_path):
