@@ -392,8 +392,8 @@ def hapke(
     342), Table II: ``w = 0.21``, ``h = 0.07``, ``theta_bar = 20 deg``, ``S(0) = 0.71``
     giving ``B0 = S(0) / (w p(0)) = 2.0``; their two-term Legendre phase function is
     replaced by one Henyey-Greenstein lobe of the same back-scatter ``p(0) = 1.68``
-    (``xi = -0.167``).  The tests hold the disk-integrated model to Allen's lunar phase
-    law, a flat full Moon and the opposition surge.
+    (``xi = -0.167``).  ``tests/test_planet.py`` holds the disk-integrated model to
+    Allen's lunar phase law, a flat full Moon and the opposition surge.
     """
     cos_i, cos_e, cos_g = np.broadcast_arrays(
         *(np.asarray(c, dtype=float) for c in (cos_i, cos_e, cos_g))

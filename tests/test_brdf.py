@@ -114,6 +114,12 @@ def test_hg_phase_normalized_and_backscattering():
     assert hg_phase(1.0, -0.2) > 1 > hg_phase(-1.0, -0.2)
 
 
+def test_moon_phase_lobe_back_scatters_as_the_average_moons_legendre_function():
+    """Helfenstein and Veverka (1987)'s average Moon: p(g) = 1 + 0.29 cos g + 0.39 P2(cos g),
+    so p(0) = 1.68; the single Henyey-Greenstein lobe that replaces it keeps p(0)."""
+    assert hg_phase(1.0, HAPKE_MOON["xi"]) == pytest.approx(1.0 + 0.29 + 0.39, abs=0.005)
+
+
 def test_shoe_amplitude_and_half_width():
     """B(0) = B0; B = B0/2 where tan(g/2) = h (h is the half width at half maximum)."""
     assert shoe(1.0, 2.0, 0.07) == pytest.approx(2.0)

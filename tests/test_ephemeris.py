@@ -76,6 +76,25 @@ def test_topocentric_altitudes_match_astropy(astropy_de421):
     # taken for UT1 (up to 0.9 s of the Earth's turn, 14").
     assert np.max(np.abs(moon.alt.deg - out["target_alt_deg"])) < 1e-3
     assert np.max(np.abs(sun.alt.deg - out["sun_alt_deg"])) < 1e-3
+    # Azimuth east of north (a mirrored east axis would give 360 - az).
+    d_az = (moon.az.deg - out["target_az_deg"] + 180.0) % 360.0 - 180.0
+    assert np.max(np.abs(d_az * np.cos(moon.alt.rad))) < 1e-3
+
+
+def test_sun_altitude_from_a_site_matches_skyfield_apparent():
+    """The Sun's apparent altitude from Boston against Skyfield's own topocentric
+    ``observe().apparent().altaz()`` (its relativistic aberration, for the site's full
+    velocity), 200 instants of 2010: they agree to 0.0007"; the diurnal part of the
+    site's velocity reversed would move it by up to 0.36"."""
+    from skyfield.api import wgs84
+
+    t = E.timescale().tt_jd(2455197.5 + np.random.default_rng(42).uniform(0, 365, 200))
+    lat, lon, h = E.SITES["boston"]
+    out = E.compute(t, (lat, lon, h))
+    k = E.load_kernel()
+    alt, _, _ = (k["earth"] + wgs84.latlon(lat, lon, elevation_m=h)).at(t).observe(
+        k["sun"]).apparent().altaz()
+    assert np.max(np.abs(alt.degrees - out["sun_alt_deg"])) < 0.01 / 3600
 
 
 @pytest.mark.filterwarnings("ignore:Tried to get polar motions")
@@ -358,17 +377,21 @@ def test_earth_rotation_matches_skyfield_itrs():
     assert np.max(np.abs(R - np.swapaxes(ref, 1, 2))) < 1e-8  # 2 mas
 
 
-def astropy_illumination(t_astropy, body):
-    """Geocentric phase angle (deg) and illuminated fraction ``(1 + cos g) / 2`` from astropy.
+def astropy_illumination(t_astropy, body, location=None):
+    """Phase angle (deg) and illuminated fraction ``(1 + cos g) / 2`` from astropy, seen
+    from the Earth's centre or from ``location`` (an ``EarthLocation``).
 
     Barycentric DE421 vectors read by astropy (jplephem, its own time scales): the Earth
-    at ``t``, the body and the Sun at the emission time ``t - lt`` (light-time iterated
-    here), phase ``g`` = the angle between the body -> Sun and body -> Earth vectors.
+    (plus the site's GCRS position, astropy's Earth rotation) at ``t``, the body and the
+    Sun at the emission time ``t - lt`` (light-time iterated here), phase ``g`` = the
+    angle between the body -> Sun and body -> observer vectors.
     """
     import astropy.units as u
     from astropy.coordinates import get_body_barycentric
 
     earth = get_body_barycentric("earth", t_astropy).xyz.to_value(u.km).T
+    if location is not None:
+        earth = earth + location.get_gcrs_posvel(t_astropy)[0].xyz.to_value(u.km).T
     lt = np.zeros(len(t_astropy))
     for _ in range(4):
         t_emit = t_astropy - lt * u.s
@@ -396,6 +419,28 @@ def test_illuminated_fraction_and_phase_angle_match_astropy(astropy_de421, targe
     assert phase.min() < 3.0 and phase.max() > (170.0 if target == "moon" else 35.0)
     np.testing.assert_allclose(out["illuminated_fraction"], frac, rtol=0, atol=1e-9)
     np.testing.assert_allclose(out["phase_angle_deg"], phase, rtol=0, atol=1e-6)
+
+
+@pytest.mark.filterwarnings("ignore:Tried to get polar motions")
+@pytest.mark.parametrize("target", ["moon", "mars"])
+def test_phase_angle_from_a_site_matches_astropy(astropy_de421, target):
+    """From Boston the phase angle is the angle at the body between the Sun and the site,
+    not the Earth's centre (for the Moon up to about 1 deg apart), against astropy's
+    site position over two years.  They agree to 0.3" (7.6e-5 deg): astropy and Skyfield
+    place the site by different UT1 and polar-motion tables, a few hundred metres."""
+    import astropy.units as u
+    from astropy.coordinates import EarthLocation
+    from astropy.time import Time
+
+    lat, lon, h = E.SITES["boston"]
+    t_astropy = Time(2455197.5 + np.linspace(0.0, 700.0, 60), format="jd", scale="utc")
+    out = E.compute(E.timescale().from_astropy(t_astropy), (lat, lon, h), target=target)
+    loc = EarthLocation.from_geodetic(lon * u.deg, lat * u.deg, h * u.m)
+    phase, _ = astropy_illumination(t_astropy, target, loc)
+    geocentric, _ = astropy_illumination(t_astropy, target)
+    if target == "moon":
+        assert np.max(np.abs(phase - geocentric)) > 0.5
+    np.testing.assert_allclose(out["phase_angle_deg"], phase, rtol=0, atol=3e-4)
 
 
 def test_missing_ephemeris_names_the_package(monkeypatch, tmp_path):

@@ -35,6 +35,22 @@ def test_solar_v_magnitude_from_willmer():
     assert set(P.SOLAR_MAGNITUDES) == set(MARS_BANDS)
 
 
+def test_solar_colours_match_the_solar_twins():
+    """The Sun's colours measured on solar twins (Ramirez et al. 2012, ApJ 752, 5):
+    B - V = 0.653, U - B = 0.166 +- 0.022, V - Rc = 0.352, V - Ic = 0.702.  Through those
+    as anchors (U 365, B 445, V 551, Rc 658, Ic 806 nm; constant beyond), every band's
+    solar magnitude relative to V agrees to 0.05 mag (Willmer's B - V is 0.63); a colour
+    of the wrong sign is 0.3 mag or more off."""
+    from moonshine.datasets import MARS_BAND_TABLE
+
+    nm = [365.0, 445.0, 551.0, 658.0, 806.0]
+    colour = [0.653 + 0.166, 0.653, 0.0, -0.352, -0.702]  # m_band - m_V
+    for band, (wavelength, _, _) in MARS_BAND_TABLE.items():
+        expected = np.interp(wavelength, nm, colour)
+        got = P.SOLAR_MAGNITUDES[band] - P.SOLAR_MAGNITUDES["V"]
+        assert got == pytest.approx(expected, abs=0.05), band
+
+
 def test_magnitude_round_trip_and_relative_error():
     """5 magnitudes are a factor of 100 (Pogson); 0.0098 mag is 0.90% (the paper's 0.9%):
     the exact 1 - 10**(-0.4 * 0.0098) = 0.899%, the first-order 0.4 ln10 * 0.0098 = 0.902%."""
