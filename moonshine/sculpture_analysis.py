@@ -32,7 +32,7 @@ from moonshine.config import Sculpture
 from moonshine.grids import coarsen, make_grid, unit_vectors
 from moonshine.inference import accumulate, gaussian_posterior, gaussian_precision, row_chunks
 from moonshine.inference import sparse_map as _sparse_map
-from moonshine.metrics import pearson_r, psnr_db
+from moonshine.metrics import pearson_r, psnr_db, ssim
 from moonshine.transport import sculpture as sc
 
 # --- spectra ---------------------------------------------------------------------------
@@ -136,23 +136,26 @@ def build_scenes(cfg, grid):
 
 def reconstruct(A, y, sigma, D, w, priors=("gaussian", "sparse"), strength="auto",
                 exponent=0.8, max_iter=40):
-    """Reconstructions ``{prior: x_hat}`` from one image ``y`` with white noise ``sigma``."""
+    """Reconstructions ``{prior: (x_hat, info)}`` from one image ``y`` with white noise
+    ``sigma``, and the Gaussian posterior std (the sparse MAP's too, as in
+    :func:`moonshine.stages.solve`: its posterior has no closed form)."""
     ne = accumulate(row_chunks(A), y, sigma)
-    g = gaussian_posterior(ne, gaussian_precision(D, w), strength, std=False)
+    g = gaussian_posterior(ne, gaussian_precision(D, w), strength)
     out = {"gaussian": (g.mean[0], {"strength": g.strength})}
     if "sparse" in priors:
         s = _sparse_map(ne, D, w, strength, p=exponent, gaussian=g, tol=1e-4,
                         max_iter=max_iter, auto_rule="matched")
         out["sparse"] = (s.x[0], {"strength": float(s.strength[0]),
                                   "iterations": int(s.iterations[0])})
-    return {k: v for k, v in out.items() if k in priors}
+    return {k: v for k, v in out.items() if k in priors}, g.std[0]
 
 
 def evaluate(section, psnr_db_list, seed):
     """Run the experiment; returns ``(metrics, arrays)`` (see :func:`run` for ``metrics``).
 
-    ``arrays``: ``x_true`` (n_light,), ``spectra`` {scene: s}, ``x_hat``
-    {(scene, psnr, prior): map}, ``scenes`` {name: Scene}, ``grid``.
+    ``arrays``: ``x_true`` (n_light,), ``spectra`` {scene: s}, ``x_hat`` and ``x_std``
+    {(scene, psnr, prior): map}, ``coverage`` {scene: column sums of A}, ``scenes``
+    {name: Scene}, ``grid``.
     """
     t_start = time.perf_counter()
     cfg = Sculpture.model_validate(section or {}).model_dump(mode="json")
@@ -177,7 +180,9 @@ def evaluate(section, psnr_db_list, seed):
     else:
         peak = {name: float(y.max()) for name, y in clean.items()}
 
-    x_hat = {}
+    x_hat, x_std = {}, {}
+    # Light each direction sends into the camera (column sums of A): zero is never seen.
+    coverage = {name: np.abs(np.asarray(scene.A)).sum(axis=0) for name, scene in scenes.items()}
     for k, name in enumerate(scenes):
         for m, level in enumerate(psnr_db_list):
             sigma = peak[name] / 10 ** (float(level) / 20)
@@ -186,17 +191,20 @@ def evaluate(section, psnr_db_list, seed):
             t0 = time.perf_counter()
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always")
-                sols = reconstruct(scenes[name].A, y, sigma, D, w, cfg["priors"],
-                                   cfg["strength"], cfg["exponent"], cfg["max_iter"])
+                sols, std = reconstruct(scenes[name].A, y, sigma, D, w, cfg["priors"],
+                                        cfg["strength"], cfg["exponent"], cfg["max_iter"])
             for c in dict.fromkeys(str(c.message) for c in caught):  # say which run
                 warnings.warn(f"sculpture {name} at {float(level):g} dB: {c}", stacklevel=2)
             dt = (time.perf_counter() - t0) / len(sols)
             for prior, (xh, info) in sols.items():
                 x_hat[(name, float(level), prior)] = xh
+                x_std[(name, float(level), prior)] = std
                 recon.append({
                     "scene": name, "noise_psnr_db": float(level), "prior": prior,
                     "psnr_db": psnr_db(xh, x_true, peak=np.max(x_true)),
                     "pearson_r": pearson_r(xh, x_true),
+                    "ssim": ssim(xh, x_true, grid, data_range=float(np.max(x_true))),
+                    "n_pixels_seen": int(np.count_nonzero(coverage[name])),
                     "snr_db": float(20 * np.log10(clean[name].max() / sigma)),
                     "sigma": float(sigma), **info, "seconds": dt,
                 })
@@ -209,17 +217,37 @@ def evaluate(section, psnr_db_list, seed):
     }
     if recon:  # the top-level scores (moonshine table) are the first reconstruction's
         first = recon[0]
-        metrics["psnr_db"], metrics["pearson_r"] = first["psnr_db"], first["pearson_r"]
+        for key in ("psnr_db", "pearson_r", "ssim", "n_pixels_seen"):
+            metrics[key] = first[key]
         metrics["headline_run"] = (f"{first['scene']}, {first['noise_psnr_db']:g} dB, "
                                    f"{first['prior']} prior: the first of {len(recon)} "
                                    "reconstructions (all in figures/sculpture_table.md)")
     metrics["seconds"] = time.perf_counter() - t_start
-    arrays = {"x_true": x_true, "spectra": spectra, "x_hat": x_hat, "scenes": scenes,
-              "grid": grid}
+    arrays = {"x_true": x_true, "spectra": spectra, "x_hat": x_hat, "x_std": x_std,
+              "coverage": coverage, "scenes": scenes, "grid": grid}
     return metrics, arrays
 
 
-def run(section, psnr_db_list, seed, figures_dir=None):
+def write_reconstructions(path, metrics, arrays):
+    """``reconstruction.h5``: ``x_hat``, ``x_std`` and ``coverage`` (reconstructions x
+    lighting directions, in the order of the reconstruction entries of ``metrics['runs']``,
+    named in the attribute ``runs``), ``x_true`` and the settings."""
+    import json
+
+    import h5py
+
+    keys = list(arrays["x_hat"])
+    with h5py.File(path, "w") as f:
+        f["x_hat"] = np.stack([arrays["x_hat"][k] for k in keys])
+        f["x_std"] = np.stack([arrays["x_std"][k] for k in keys])
+        f["coverage"] = np.stack([arrays["coverage"][k[0]] for k in keys])
+        f["x_true"] = arrays["x_true"]
+        f.attrs["runs"] = json.dumps([{"scene": k[0], "noise_psnr_db": k[1], "prior": k[2]}
+                                      for k in keys])
+        f.attrs["config"] = json.dumps(metrics["settings"])
+
+
+def run(section, psnr_db_list, seed, figures_dir=None, results_dir=None):
     """Sculpture experiment: returns a JSON-ready metrics dict, writes figures if asked.
 
     ``section``: a :class:`moonshine.config.Sculpture` or a mapping of its fields (missing
@@ -231,10 +259,14 @@ def run(section, psnr_db_list, seed, figures_dir=None):
 
     ``metrics['runs']``: one entry per scene (``scene``, ``energy_first9``,
     ``effective_rank``, ``condition_number``, ``light_per_pixel``, ...), then one per
-    (scene, noise level, prior) (``noise_psnr_db``, ``prior``, ``psnr_db`` and
-    ``pearson_r`` of the reconstruction, ``snr_db`` of the scene's own image).
+    (scene, noise level, prior) (``noise_psnr_db``, ``prior``, ``psnr_db``,
+    ``pearson_r`` and ``ssim`` of the reconstruction, ``n_pixels_seen`` the lighting
+    directions that reach the camera, ``snr_db`` of the scene's own image).
+    ``results_dir``: where ``reconstruction.h5`` goes (:func:`write_reconstructions`).
     """
     metrics, arrays = evaluate(section, list(psnr_db_list), seed)
+    if results_dir is not None:
+        write_reconstructions(Path(results_dir) / "reconstruction.h5", metrics, arrays)
     if figures_dir is not None:
         figures_dir = Path(figures_dir)
         figures_dir.mkdir(parents=True, exist_ok=True)

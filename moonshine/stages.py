@@ -1194,7 +1194,7 @@ def sculpture_stage(ctx, out):
 
     def build(tmp):
         metrics = run_sculpture(exp.sculpture, exp.noise.levels, exp.noise.seed,
-                                tmp / "figures" if exp.output.figures else None)
+                                tmp / "figures" if exp.output.figures else None, tmp)
         metrics.update(report_key=ctx.keys[ctx.name], **provenance(exp))
         metrics["seconds"] = {"sculpture": metrics["seconds"]}
         return metrics

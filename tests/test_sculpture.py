@@ -2,6 +2,7 @@
 
 import json
 
+import h5py
 import numpy as np
 import pytest
 
@@ -166,7 +167,7 @@ def test_run_small(tmp_path):
     # The pinhole's dim 30 dB image makes the evidence want the smoothest map: the
     # warning says which run.
     with pytest.warns(UserWarning, match=r"^sculpture pinhole at 30 dB: evidence maximum"):
-        m = sa.run(SMALL, levels, seed=2, figures_dir=tmp_path)
+        m = sa.run(SMALL, levels, seed=2, figures_dir=tmp_path, results_dir=tmp_path)
     json.dumps(m)  # JSON-ready
     spec = [r for r in m["runs"] if "energy_first9" in r]
     rec = [r for r in m["runs"] if "noise_psnr_db" in r]
@@ -175,7 +176,24 @@ def test_run_small(tmp_path):
     for r in spec:
         assert {"energy_first9", "effective_rank", "condition_number", "light_per_pixel"} <= set(r)
     # The top-level scores (`moonshine table`) say which of the runs they are.
-    assert (m["psnr_db"], m["pearson_r"]) == (rec[0]["psnr_db"], rec[0]["pearson_r"])
+    for key in ("psnr_db", "pearson_r", "ssim", "n_pixels_seen"):
+        assert m[key] == rec[0][key]
+    assert all(-1 < r["ssim"] <= 1 and 0 < r["n_pixels_seen"] <= m["n_pixels"] for r in rec)
+    # reconstruction.h5 holds the maps scored: PSNR by hand, 20 log10(peak / rms error).
+    with h5py.File(tmp_path / "reconstruction.h5") as f:
+        x_hat, x_std, x_true = f["x_hat"][:], f["x_std"][:], f["x_true"][:]
+        names = json.loads(f.attrs["runs"])
+    assert [(n["scene"], n["noise_psnr_db"], n["prior"]) for n in names] == [
+        (r["scene"], r["noise_psnr_db"], r["prior"]) for r in rec]
+    rms = np.sqrt(np.mean((x_hat - x_true) ** 2, axis=1))
+    np.testing.assert_allclose(20 * np.log10(x_true.max() / rms), [r["psnr_db"] for r in rec],
+                               rtol=1e-10)
+    # Less noise, less posterior std; the convex sphere's rank-9 blur keeps its std at
+    # 70 dB ten times the occluding scenes'.
+    std = {(r["scene"], r["noise_psnr_db"]): np.median(x_std[i]) for i, r in enumerate(rec)}
+    for name in SCULPTURE_SCENES:
+        assert std[name, 70.0] < std[name, 30.0]
+    assert std["sphere", 70.0] > 10 * max(std["pinhole", 70.0], std["coded", 70.0])
     assert m["headline_run"].startswith(f"sphere, 30 dB, gaussian prior: the first of {len(rec)}")
     # Same absolute sigma for every scene at a noise level (referenced to the sphere).
     for lv in levels:
