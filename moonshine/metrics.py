@@ -80,18 +80,27 @@ def ssim_map(img1, img2, sigma=1.5, data_range=1.0, k1=0.01, k2=0.03):
     return ((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx * mx + my * my + c1) * (vx + vy + c2))
 
 
+def _ssim_image(grid, x):
+    """A map as the image SSIM windows run over: a lat-lon grid's own; a HEALPix map
+    resampled to about its own resolution (``4 nside x 2 nside``), not the 1-degree
+    display image, whose 1.5-pixel windows would fall inside single cells."""
+    if grid.kind == "healpix":
+        return grid.to_image(x, n_lon=4 * grid.nside, n_lat=2 * grid.nside)
+    return grid.to_image(x)
+
+
 def ssim(x_hat, x_true, grid, mask=None, **kw):
     """Mean SSIM of the map images over masked pixels, averaged over bands.
 
-    Windows are computed on the whole image (``grid.to_image``); ``mask`` only
+    Windows are computed on the whole image (:func:`_ssim_image`); ``mask`` only
     selects which local SSIM values are averaged.
     """
-    a = grid.to_image(np.atleast_2d(np.asarray(x_hat, float)))
-    b = grid.to_image(np.atleast_2d(np.asarray(x_true, float)))
+    a = _ssim_image(grid, np.atleast_2d(np.asarray(x_hat, float)))
+    b = _ssim_image(grid, np.atleast_2d(np.asarray(x_true, float)))
     s = ssim_map(a, b, **kw)
     if mask is None:
         return float(s.mean())
-    m = grid.to_image(np.asarray(mask, float)) > 0.5
+    m = _ssim_image(grid, np.asarray(mask, float)) > 0.5
     return float(s[:, m].mean()) if m.any() else float("nan")
 
 

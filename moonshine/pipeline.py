@@ -194,7 +194,7 @@ def plan(exp, cache):
         key = stage_key(name, st.version, st.fields(exp), {u: keys[u] for u in st.upstream})
         keys[name] = key
         if name in RESULT_STAGES:
-            status = report_status(exp, key)
+            status = report_status(exp, key)[0]
             path = results_dir(exp) / "metrics.json"
         else:
             status, path = cache.status(name, key), cache.path(name, key)
@@ -221,17 +221,18 @@ def plan_dir(exp):
 
 
 def report_status(exp, key):
-    """``'hit'`` if the results folder holds this key's report, ``'corrupt'`` if it does
-    but is damaged (:func:`damaged_output`; it is rebuilt, not reported finished), else
-    ``'miss'``."""
+    """``('hit' | 'corrupt' | 'miss', why)``: ``'hit'`` if the results folder holds this
+    key's report, ``'corrupt'`` if it does but is damaged (``why``, from
+    :func:`damaged_output`; it is rebuilt, not reported finished), else ``'miss'``."""
     folder = results_dir(exp)
     try:
         data = json.loads((folder / "metrics.json").read_text())
     except (OSError, ValueError):
-        return "miss"
+        return "miss", None
     if not (isinstance(data, dict) and data.get("report_key") == key):
-        return "miss"
-    return "corrupt" if damaged_output(folder, data) else "hit"
+        return "miss", None
+    why = damaged_output(folder, data)
+    return ("corrupt" if why else "hit"), why
 
 
 def damaged_output(folder, metrics):
@@ -302,12 +303,9 @@ def run(exp, cache_dir, until=None, force=False, progress=None, summary=None, ex
             if name in RESULT_STAGES:
                 # The key's lock also serializes concurrent runs writing one results folder.
                 with cache.lock(name, row["key"]):
-                    status = report_status(exp, row["key"])
+                    status, why = report_status(exp, row["key"])
                     if status == "corrupt" and not force:
-                        folder = results_dir(exp)
-                        why = damaged_output(folder, json.loads(
-                            (folder / "metrics.json").read_text()))
-                        warnings.warn(f"{folder} is damaged ({why}): rebuilding it",
+                        warnings.warn(f"{results_dir(exp)} is damaged ({why}): rebuilding it",
                                       stacklevel=2)
                     computed = force or status != "hit"
                     if computed:

@@ -228,10 +228,10 @@ def evaluate(section, psnr_db_list, seed):
     return metrics, arrays
 
 
-def write_reconstructions(path, metrics, arrays):
+def write_reconstructions(path, arrays, config_json):
     """``reconstruction.h5``: ``x_hat``, ``x_std`` and ``coverage`` (reconstructions x
     lighting directions, in the order of the reconstruction entries of ``metrics['runs']``,
-    named in the attribute ``runs``), ``x_true`` and the settings."""
+    named in the attribute ``runs``), ``x_true`` and the experiment's ``config``."""
     import json
 
     import h5py
@@ -244,10 +244,10 @@ def write_reconstructions(path, metrics, arrays):
         f["x_true"] = arrays["x_true"]
         f.attrs["runs"] = json.dumps([{"scene": k[0], "noise_psnr_db": k[1], "prior": k[2]}
                                       for k in keys])
-        f.attrs["config"] = json.dumps(metrics["settings"])
+        f.attrs["config"] = config_json
 
 
-def run(section, psnr_db_list, seed, figures_dir=None, results_dir=None):
+def run(section, psnr_db_list, seed, figures_dir=None, results_dir=None, config_json="{}"):
     """Sculpture experiment: returns a JSON-ready metrics dict, writes figures if asked.
 
     ``section``: a :class:`moonshine.config.Sculpture` or a mapping of its fields (missing
@@ -262,11 +262,12 @@ def run(section, psnr_db_list, seed, figures_dir=None, results_dir=None):
     (scene, noise level, prior) (``noise_psnr_db``, ``prior``, ``psnr_db``,
     ``pearson_r`` and ``ssim`` of the reconstruction, ``n_pixels_seen`` the lighting
     directions that reach the camera, ``snr_db`` of the scene's own image).
-    ``results_dir``: where ``reconstruction.h5`` goes (:func:`write_reconstructions`).
+    ``results_dir``: where ``reconstruction.h5`` goes, with ``config_json`` the
+    experiment's canonical config (:func:`write_reconstructions`; None: not written).
     """
     metrics, arrays = evaluate(section, list(psnr_db_list), seed)
     if results_dir is not None:
-        write_reconstructions(Path(results_dir) / "reconstruction.h5", metrics, arrays)
+        write_reconstructions(Path(results_dir) / "reconstruction.h5", arrays, config_json)
     if figures_dir is not None:
         figures_dir = Path(figures_dir)
         figures_dir.mkdir(parents=True, exist_ok=True)

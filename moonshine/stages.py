@@ -1006,7 +1006,7 @@ def write_products(folder, exp, grid, bands, datasets, **attrs):
             f.attrs[key] = value
     if exp.output.fits:
         write_fits_maps(folder, grid, datasets["x_hat"], datasets["x_std"], datasets["x_true"],
-                        bands, exp.scene.body, twin=getattr(exp.target, "orbit", None) is not None)
+                        bands, exp.scene.body, twin=exp.target.orbit is not None)
 
 
 def provenance(exp):
@@ -1194,7 +1194,8 @@ def sculpture_stage(ctx, out):
 
     def build(tmp):
         metrics = run_sculpture(exp.sculpture, exp.noise.levels, exp.noise.seed,
-                                tmp / "figures" if exp.output.figures else None, tmp)
+                                tmp / "figures" if exp.output.figures else None, tmp,
+                                exp.canonical_json())
         metrics.update(report_key=ctx.keys[ctx.name], **provenance(exp))
         metrics["seconds"] = {"sculpture": metrics["seconds"]}
         return metrics

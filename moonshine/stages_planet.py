@@ -38,7 +38,6 @@ publishing of results).
   ``resolution.png``; maps of realization 0).
 """
 
-import hashlib
 import json
 import warnings
 from dataclasses import dataclass
@@ -47,6 +46,7 @@ import numpy as np
 
 from . import ephemeris, photometry
 from . import stages as S
+from .cache import file_sha256
 from .constants import RADIUS_KM
 from .grids import normalized
 from .metrics import COVERAGE_RULE
@@ -72,7 +72,7 @@ def _digest(exp):
     if exp.observations is None:
         return None
     try:
-        return hashlib.sha256(observations_path(exp).read_bytes()).hexdigest()
+        return file_sha256(observations_path(exp))
     except OSError:
         return "unreadable"  # the stage itself reports the problem
 
@@ -137,7 +137,7 @@ def _read_once(path, bands, strict, span, sites):
     """:func:`moonshine.photometry.read_photometry`, reusing the last result while the
     file's bytes are unchanged (hashing takes milliseconds, parsing a large file seconds)."""
     try:
-        digest = hashlib.sha256(path.read_bytes()).hexdigest()
+        digest = file_sha256(path)
     except OSError:
         return photometry.read_photometry(path, bands, strict, span, sites)  # its error
     key = (str(path.resolve()), digest, bands, strict, span, sites)
@@ -383,6 +383,7 @@ def planet_observe_stage(ctx, out):
         out["sigma_runs"] = sigma  # (entries, levels, bands)
         # DESIGN.md's names, as the other kinds': the first entry at the first level.
         out["y"] = out["y_runs"][0, :, :len(rows[0])] if rows else np.zeros((n_bands, 0))
+        out["y"].attrs["rows"] = "rows sampling_rows[0:sampling_offsets[1]] of the transfer's A"
         out["sigma"] = sigma[0, 0] if rows else np.zeros(n_bands)
         out.attrs["mode"] = "simulated"
         out.attrs["psnr_db"] = levels

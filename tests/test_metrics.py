@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.stats import norm, pearsonr
 
-from moonshine.grids import LatLonGrid
+from moonshine.grids import HealpixGrid, LatLonGrid
 from moonshine.metrics import (
     coverage_mask,
     hemisphere_metrics,
@@ -85,6 +85,20 @@ def test_ssim_identity_constants_and_wrap():
     y = np.clip(x + 0.3 * np.random.default_rng(3).normal(size=grid.n_pix), 0, 1)
     roll = lambda v: np.roll(grid.to_image(v), 5, axis=1).ravel()
     assert np.isclose(ssim(roll(x), roll(y), grid), ssim(x, y, grid), rtol=1e-12)
+
+
+def test_ssim_of_a_healpix_map_sees_its_structure():
+    """On a coarse HEALPix map (nside 4, cells of 15 deg) SSIM ranks maps by structure:
+    a good reconstruction near 1, the flat map at the mean and a shuffled map near 0
+    (resampled to the 1-degree display image, the flat map scored 0.73 on the sculpture's
+    sky, above some of its reconstructions)."""
+    grid = HealpixGrid(4)
+    n = grid.normals
+    x = 0.5 + 0.25 * n[:, 2] + 0.4 * n[:, 0] * n[:, 1]
+    rng = np.random.default_rng(0)
+    assert ssim(x + 0.01 * rng.standard_normal(grid.n_pix), x, grid) > 0.9
+    assert ssim(np.full(grid.n_pix, x.mean()), x, grid) < 0.3
+    assert abs(ssim(rng.permutation(x), x, grid)) < 0.3
 
 
 def test_longitude_and_coverage_masks():

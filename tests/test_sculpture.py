@@ -178,7 +178,7 @@ def test_run_small(tmp_path):
     # The top-level scores (`moonshine table`) say which of the runs they are.
     for key in ("psnr_db", "pearson_r", "ssim", "n_pixels_seen"):
         assert m[key] == rec[0][key]
-    assert all(-1 < r["ssim"] <= 1 and 0 < r["n_pixels_seen"] <= m["n_pixels"] for r in rec)
+    assert all(0 < r["n_pixels_seen"] <= m["n_pixels"] for r in rec)
     # reconstruction.h5 holds the maps scored: PSNR by hand, 20 log10(peak / rms error).
     with h5py.File(tmp_path / "reconstruction.h5") as f:
         x_hat, x_std, x_true = f["x_hat"][:], f["x_std"][:], f["x_true"][:]
@@ -194,6 +194,12 @@ def test_run_small(tmp_path):
     for name in SCULPTURE_SCENES:
         assert std[name, 70.0] < std[name, 30.0]
     assert std["sphere", 70.0] > 10 * max(std["pinhole", 70.0], std["coded", 70.0])
+    # SSIM ranks by structure: every 70 dB map above the flat map at the truth's mean.
+    from moonshine.metrics import ssim
+
+    flat = ssim(np.full_like(x_true, x_true.mean()), x_true, HealpixGrid(SMALL["grid"]["nside"]),
+                data_range=x_true.max())
+    assert all(r["ssim"] > flat + 0.3 for r in rec if r["noise_psnr_db"] == 70.0)
     assert m["headline_run"].startswith(f"sphere, 30 dB, gaussian prior: the first of {len(rec)}")
     # Same absolute sigma for every scene at a noise level (referenced to the sphere).
     for lv in levels:
