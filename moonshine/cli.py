@@ -203,7 +203,7 @@ def _result_summary(path):
         if "n_pixels_seen" in m:
             head += (f" over the {m['n_pixels_scored']} pixels scored ({m['n_pixels_seen']} "
                      f"of {m['n_pixels']} seen)" if "n_pixels_scored" in m else
-                     f" over the pixels seen ({m['n_pixels_seen']} of {m['n_pixels']})")
+                     f" ({m['n_pixels_seen']} of {m['n_pixels']} pixels seen)")
         if "uniform_fit" in m:
             head += (" (a uniform map fitted to the data: "
                      f"{num(m['uniform_fit']['psnr_db'], '.2f')} dB)")
