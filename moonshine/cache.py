@@ -50,6 +50,25 @@ def new_temporary(folder, prefix, suffix="", folder_too=False):
     raise FileExistsError(f"no free temporary name in {folder}")
 
 
+@contextlib.contextmanager
+def folder_lock(folder):
+    """Exclusive ``flock`` on a folder itself (no lock file left behind), for the few
+    renames that swap a result into it: runs with different caches share no key lock.
+    Where the file system offers no ``flock`` it does not lock, as before."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        fd = None
+    try:
+        if fd is not None:
+            with contextlib.suppress(OSError):
+                fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        if fd is not None:
+            os.close(fd)  # closing the last descriptor releases the lock
+
+
 class CacheError(OSError):
     """The cache directory cannot be used (read-only, full, not a directory)."""
 

@@ -1121,10 +1121,11 @@ def publish(final, build, experiment, entries=RESULT_ENTRIES, field="output.dir"
     import shutil
     from pathlib import Path
 
-    from .cache import check_free_space, new_temporary
+    from .cache import check_free_space, folder_lock, new_temporary
 
     final = Path(final)
-    check_replaceable(final, experiment, entries=entries, field=field)
+    with folder_lock(final.parent):  # not while another publish swaps it
+        check_replaceable(final, experiment, entries=entries, field=field)
     try:
         check_free_space(final.parent, RESULT_BYTES, "a results folder")
         final.parent.mkdir(parents=True, exist_ok=True)
@@ -1139,21 +1140,26 @@ def publish(final, build, experiment, entries=RESULT_ENTRIES, field="output.dir"
             (tmp / "figures").rmdir()
         metrics["outputs_sha256"] = outputs_sha256(tmp)
         (tmp / "metrics.json").write_text(json.dumps(_json_safe(metrics), indent=2))
-        if final.exists():
-            _remove(old)
-            final.rename(old)
-            moved = True
-        tmp.rename(final)
+        with folder_lock(final.parent):  # one swap at a time, whatever the cache
+            check_replaceable(final, experiment, entries=entries, field=field)  # again, now
+            try:
+                if final.exists():
+                    _remove(old)
+                    final.rename(old)
+                    moved = True
+                tmp.rename(final)
+            except BaseException:
+                if moved and not final.exists():  # stopped between the renames: old back
+                    with contextlib.suppress(OSError):
+                        old.rename(final)
+                raise
+            with contextlib.suppress(OSError):  # published: the previous result is clutter
+                _remove(old)
     except BaseException as e:
-        if moved and not final.exists():  # stopped between the two renames: the old back
-            with contextlib.suppress(OSError):
-                old.rename(final)
         shutil.rmtree(tmp, ignore_errors=True)
         if isinstance(e, OSError):  # a disk filled or a folder changed under the run
             raise ValueError(f"{field}: cannot write {final}: {e.strerror or e}") from None
         raise
-    with contextlib.suppress(OSError):  # published: the previous result is only clutter
-        _remove(old)
 
 
 def outputs_sha256(folder):

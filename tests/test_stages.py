@@ -313,6 +313,33 @@ def test_publish_interrupted_between_its_renames_puts_the_old_result_back(tmp_pa
     assert sorted(p.name for p in folder.parent.iterdir()) == ["t"]
 
 
+def test_concurrent_publishes_to_one_folder_all_succeed(tmp_path):
+    """Runs with different caches share no key lock: four publishers replacing one
+    results folder 20 times each all succeed (unlocked, about a third of them failed on a
+    folder renamed under them), and the folder holds one whole result."""
+    import threading
+
+    from moonshine.stages import publish
+
+    folder, errors = tmp_path / "results" / "t", []
+
+    def publisher(k):
+        for _ in range(20):
+            try:
+                publish(folder, lambda tmp: {"psnr_db": float(k)}, "t")
+            except Exception as e:  # any failure is what the test looks for
+                errors.append(repr(e))
+
+    threads = [threading.Thread(target=publisher, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    assert sorted(p.name for p in folder.parent.iterdir()) == ["t"]
+    assert json.loads((folder / "metrics.json").read_text())["psnr_db"] in (0, 1, 2, 3)
+
+
 def test_publish_onto_a_full_disk_is_one_line(tmp_path, monkeypatch):
     import shutil
     from collections import namedtuple
