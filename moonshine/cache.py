@@ -187,13 +187,11 @@ class Cache:
                 with open(tmp, "rb") as fh:
                     os.fsync(fh.fileno())
                 os.replace(tmp, final)
-            except OSError as e:
+            except (OSError, RuntimeError) as e:
                 Path(tmp).unlink(missing_ok=True)
-                if e.errno in (28, 30, 13):  # ENOSPC, EROFS, EACCES
+                if isinstance(e, OSError) and e.errno in (28, 30, 13):  # ENOSPC, EROFS, EACCES
                     raise CacheError(f"cannot write {final}: {e.strerror}") from None
-                raise
-            except RuntimeError:  # HDF5 reports a full disk as a failed file operation
-                Path(tmp).unlink(missing_ok=True)
+                # HDF5 reports a full disk as a failed file operation, without an errno.
                 if shutil.disk_usage(final.parent).free < 16 * 2**20:
                     raise CacheError(f"cannot write {final}: no space left on the device")\
                         from None

@@ -168,6 +168,32 @@ def test_a_disk_too_full_for_a_stage_is_refused_in_words(tmp_path, monkeypatch):
     check_free_space(tmp_path, 8 * 10**6, "the transfer matrix")
 
 
+@pytest.mark.parametrize("error", [OSError("Can't synchronously write data (file write "
+                                           "failed)"), RuntimeError("Can't decrement id ref")])
+def test_a_disk_filling_during_a_stage_write_is_one_line(tmp_path, monkeypatch, error):
+    """HDF5 failing on a full disk says so without an errno (an OSError or a RuntimeError):
+    with the disk then full it is a CacheError in words and the temporary file is gone;
+    with room left the error is HDF5's own."""
+    import shutil
+    from collections import namedtuple
+
+    usage = namedtuple("usage", "total used free")
+
+    def compute(f):
+        f["x"] = [1]
+        raise error
+
+    cache = Cache(tmp_path)
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**9, 10**9 - 10**6, 10**6))
+    with pytest.raises(CacheError, match=r"^cannot write .*: no space left on the device$"):
+        cache.get_or_compute("s", "a" * 64, {}, compute)
+    assert [p.name for p in (tmp_path / "s").iterdir()] == [f"{'a' * 16}.lock"]
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**9, 0, 10**9))
+    with pytest.raises(type(error)) as raised:
+        cache.get_or_compute("s", "a" * 64, {}, compute)
+    assert not isinstance(raised.value, CacheError)
+
+
 def test_a_killed_runs_temporary_file_is_removed_by_the_next(tmp_path):
     """A SIGKILL leaves ``.<key>.<hex>.tmp``; the next writer of that key, holding its
     lock, removes it (another key's is left to its own writer)."""
