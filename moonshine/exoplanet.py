@@ -283,6 +283,9 @@ class SpinFit:
     n_evaluations: int
     harmonics: tuple = ()
     history: list = field(default_factory=list)
+    #: Laplace standard deviations (:func:`laplace_std`): period (h), obliquity and
+    #: azimuth (deg); None where the evidence has no maximum's curvature.
+    std: dict = field(default_factory=dict)
 
     def spin(self, template):
         """A :class:`Spin` with the fitted values and ``template``'s gauge (epoch, W0)."""
@@ -293,7 +296,32 @@ class SpinFit:
         return {"period_h": self.period_h, "obliquity_deg": self.obliquity_deg,
                 "azimuth_deg": self.azimuth_deg, "log_evidence": self.log_evidence,
                 "strength": self.strength, "apparent_period_h": self.apparent_period_h,
-                "n_evaluations": self.n_evaluations}
+                "n_evaluations": self.n_evaluations,
+                **{f"{k}_std": v for k, v in self.std.items()}}
+
+
+def laplace_std(log_density, x0, steps):
+    """Standard deviations of the Laplace approximation of ``exp(log_density)`` at its
+    maximum ``x0``: ``sqrt(diag((-H)^-1))`` with ``H`` the Hessian by central differences
+    of ``steps`` (exact for a quadratic; Bishop 2006, Sec. 4.4).  An array of NaN where
+    ``-H`` is not positive definite (no maximum, or a direction the density ignores).
+    Costs ``2 n^2 + 1`` evaluations for ``n`` parameters."""
+    x0, h = np.asarray(x0, float), np.asarray(steps, float)
+    n = len(x0)
+    f0 = log_density(x0)
+    H = np.empty((n, n))
+    e = np.eye(n) * h
+    for i in range(n):
+        H[i, i] = (log_density(x0 + e[i]) - 2 * f0 + log_density(x0 - e[i])) / h[i] ** 2
+        for j in range(i + 1, n):
+            H[i, j] = H[j, i] = (log_density(x0 + e[i] + e[j]) - log_density(x0 + e[i] - e[j])
+                                 - log_density(x0 - e[i] + e[j])
+                                 + log_density(x0 - e[i] - e[j])) / (4 * h[i] * h[j])
+    try:
+        L = np.linalg.cholesky(-H)
+    except np.linalg.LinAlgError:
+        return np.full(n, np.nan)
+    return np.sqrt(np.sum(np.linalg.inv(L) ** 2, axis=0))
 
 
 class SpinLikelihood:
@@ -507,6 +535,14 @@ def estimate_spin(t_jd, y, sigma, orbit, template, grid, radius_km, brdf,
             best, best_val = np.array(point(res.x)), float(-res.fun)
     f, eps, phi = best
     strength = next(h[4] for h in history[::-1] if h[3] == best_val)
+    # Local uncertainty: the profiled evidence as a likelihood of the spin (flat prior),
+    # on steps well inside the peak's width in each (0.01 / T turns the spin phase by
+    # 3.6 deg over the span).
+    sd = laplace_std(lambda p: like(24.0 / p[0], float(np.clip(p[1], 0.0, 180.0)), p[2])[0],
+                     best, (0.01 / span, 0.5, 1.0))
+    std = {"period_h": float(24.0 * sd[0] / f**2), "obliquity_deg": float(sd[1]),
+           "azimuth_deg": float(sd[2])}
+    std = {k: (v if np.isfinite(v) else None) for k, v in std.items()}
     return SpinFit(period_h=float(24.0 / f), obliquity_deg=float(eps),
                    azimuth_deg=float(phi % 360.0), log_evidence=best_val, strength=strength,
                    apparent_period_h=24.0 / f_app, periodogram=(freq, power),
@@ -514,4 +550,4 @@ def estimate_spin(t_jd, y, sigma, orbit, template, grid, radius_km, brdf,
                    period_scan=(24.0 / f_scan, scans,
                                 [(float(obliquities[a]), float(azimuths[b])) for a, b in starts]),
                    angle_scan=(obliquities, azimuths, ev1), n_evaluations=like.n_evaluations,
-                   history=history)
+                   history=history, std=std)

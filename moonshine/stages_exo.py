@@ -80,17 +80,21 @@ class _Switch(Stage):
 
     base: Stage = None
     exo_sections: tuple = ()
+    exo_version: str = "1"
 
     def fields(self, exp):
         if not is_exoplanet(exp):
             return self.base.fields(exp)
         data = section_fields(exp, self.exo_sections)
         data.update(kind=exp.kind, target_body=exp.target.body, exoplanet=True)
+        if self.exo_version != "1":  # the keys of exoplanet stages never changed stay
+            data["exo_version"] = self.exo_version
         return data
 
 
-def _exoplanet_stage(name, sections):
-    """Register ``fn`` as the exoplanet version of the planet kind's stage ``name``."""
+def _exoplanet_stage(name, sections, version="1"):
+    """Register ``fn`` as the exoplanet version of the planet kind's stage ``name``;
+    ``version`` changes the keys of exoplanet experiments only."""
     def register(fn):
         base = STAGES[(KIND, name)] if (KIND, name) in STAGES else STAGES[(None, name)]
 
@@ -98,7 +102,8 @@ def _exoplanet_stage(name, sections):
             return (fn if is_exoplanet(ctx.exp) else base.run)(ctx, out)
 
         STAGES[(KIND, name)] = _Switch(base.name, base.version, base.upstream, base.sections,
-                                       run, base=base, exo_sections=tuple(sections))
+                                       run, base=base, exo_sections=tuple(sections),
+                                       exo_version=version)
         return fn
     return register
 
@@ -206,7 +211,8 @@ def _fit_inputs(exp, tr):
     return jd, orbit, template, brdf
 
 
-@_exoplanet_stage("reconstruct", sections=("reconstruction", "grid", "target", "scene.brdf"))
+@_exoplanet_stage("reconstruct", sections=("reconstruction", "grid", "target", "scene.brdf"),
+                  version="2")
 def exo_reconstruct_stage(ctx, out):
     exp = ctx.exp
     base = STAGES[(KIND, "reconstruct")].base
@@ -316,6 +322,13 @@ def exo_report_stage(ctx, out):
                 "obliquity_error_deg": f0["obliquity_deg"] - spin_true["obliquity_deg"],
                 "azimuth_error_deg": (f0["azimuth_deg"] - spin_true["azimuth_deg"] + 180)
                 % 360 - 180}
+            fit = metrics["spin_fit"]
+            # The errors in units of the fit's own (Laplace) std: ~N(0, 1) if it is honest.
+            for key, err in (("period", fit["period_h"] - spin_true["period_h"]),
+                             ("obliquity", fit["obliquity_error_deg"]),
+                             ("azimuth", fit["azimuth_error_deg"])):
+                std = fit.get(f"{key}_{'h' if key == 'period' else 'deg'}_std")
+                fit[f"{key}_z"] = err / std if std else None
             if len(fits) > 1:
                 metrics["spin_fits"] = fits
             # The planet report left it out: A must be at the fitted spin.
@@ -410,7 +423,8 @@ def _spin_figure(path, rc, fit, truth):
     axes[1].set_ylim(max(float(np.min(scans - scans.max())), -5e4), 100)
     axes[1].set_xlabel("sidereal period (h)", fontsize=8)
     axes[1].set_ylabel("log evidence - max", fontsize=8)
-    axes[1].set_title(f"period scan: fit {fit['period_h']:.5f} h (error "
+    pm = f" +- {fit['period_h_std']:.1g}" if fit.get("period_h_std") else ""
+    axes[1].set_title(f"period scan: fit {fit['period_h']:.5f}{pm} h (error "
                       f"{fit['period_error_percent']:+.4f}%)", fontsize=9)
     axes[1].legend(fontsize=6)
     obl, az = rc["angle_scan_obliquity_deg"][:], rc["angle_scan_azimuth_deg"][:]

@@ -171,11 +171,23 @@ def test_edge_on_zero_obliquity_cannot_tell_north_from_south():
 
 # --- blind spin ------------------------------------------------------------------------------
 
+def test_laplace_std_of_a_gaussian_is_its_covariance():
+    """For a Gaussian log density central differences are exact: the Laplace stds are
+    sqrt(diag C) of its covariance C at any step; a saddle has no Laplace std."""
+    C = np.array([[4.0, 1.2, -0.4], [1.2, 1.0, 0.1], [-0.4, 0.1, 0.25]])
+    P_, m = np.linalg.inv(C), np.array([24.0, 10.0, -3.0])
+    log_p = lambda x: -0.5 * (x - m) @ P_ @ (x - m) + 7.0  # noqa: E731
+    for steps in ((0.1, 0.1, 0.1), (3.0, 0.5, 0.01)):
+        np.testing.assert_allclose(X.laplace_std(log_p, m, steps), [2.0, 1.0, 0.5], rtol=1e-6)
+    saddle = lambda x: x[0] ** 2 - x[1] ** 2  # noqa: E731
+    assert np.all(np.isnan(X.laplace_std(saddle, [0.0, 0.0], (0.1, 0.1))))
+
+
 def test_blind_spin_of_an_earth_twin():
     """Earth twin (Blue Marble on 48x24, the Earth's orbit seen at 60 deg, sidereal period
     23.9345 h, obliquity 23.44 deg), one orbit every 4 h at 60 dB: the periodogram and the
     marginal likelihood on a coarser 18x9 grid recover the sidereal period within 0.1%
-    and the obliquity within 10 deg (the issue's requirement)."""
+    and the obliquity within 10 deg (the issue's requirement), each with a Laplace std."""
     o = X.Orbit(period_days=365.256, periastron_jd=T0 + 2.0, eccentricity=0.0167,
                 inclination_deg=60.0, periastron_deg=102.9)
     truth = X.Spin(23.9345, T0, obliquity_deg=23.44, azimuth_deg=30.0)
@@ -189,6 +201,15 @@ def test_blind_spin_of_an_earth_twin():
                           LAMBERT, obliquity_step_deg=15.0, azimuth_step_deg=45.0, n_starts=2)
     assert abs(fit.period_h / truth.period_h - 1.0) < 1e-3
     assert abs(fit.obliquity_deg - truth.obliquity_deg) < 10.0
+    # The Laplace stds: the period and azimuth errors within 3 of them (measured -0.3 and
+    # 0.4); the obliquity's 1.6 deg is 2.0 of its 0.77 deg: the coarse search map's model
+    # error, which the fitted white noise level does not fully describe.
+    z = {k: e / fit.std[k] for k, e in (
+        ("period_h", fit.period_h - truth.period_h),
+        ("obliquity_deg", fit.obliquity_deg - truth.obliquity_deg),
+        ("azimuth_deg", fit.azimuth_deg - truth.azimuth_deg))}
+    assert abs(z["period_h"]) < 3 and abs(z["azimuth_deg"]) < 3 and abs(z["obliquity_deg"]) < 4
+    assert 0 < fit.std["period_h"] < 1e-3 and 0 < fit.std["obliquity_deg"] < 5
     # The apparent (photometric) period lies between the sidereal and the synodic ones.
     synodic = 1.0 / (1.0 / truth.period_h - 1.0 / (o.period_days * 24.0))
     assert truth.period_h - 0.01 < fit.apparent_period_h < synodic + 0.01
@@ -295,5 +316,9 @@ def test_exoplanet_pipeline_blind_spin(tmp_path):
     folder = tmp_path / "results" / "exo-blind"
     m = json.loads((folder / "metrics.json").read_text())
     assert abs(m["spin_fit"]["period_error_percent"]) < 1.0
+    fit = m["spin_fit"]  # the errors also in units of the fit's Laplace std
+    assert fit["period_z"] == pytest.approx((fit["period_h"] - 23.9345) / fit["period_h_std"])
+    assert fit["obliquity_z"] == pytest.approx(fit["obliquity_error_deg"]
+                                               / fit["obliquity_deg_std"])
     for fig in ("spin_fit.png", "light_curve_fit.png", "orbit.png", "resolution.png"):
         assert (folder / "figures" / fig).stat().st_size > 10_000
