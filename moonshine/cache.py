@@ -54,7 +54,9 @@ def new_temporary(folder, prefix, suffix="", folder_too=False):
 def folder_lock(folder):
     """Exclusive ``flock`` on a folder itself (no lock file left behind), for the few
     renames that swap a result into it: runs with different caches share no key lock.
-    Where the file system offers no ``flock`` it does not lock, as before."""
+    A folder that cannot be opened, or a file system without ``flock`` on a read-only
+    descriptor (NFS), gets no lock: publishing then works as it did unlocked.  Not
+    re-entrant: a second lock of the same folder in one process waits for the first."""
     try:
         fd = os.open(folder, os.O_RDONLY)
     except OSError:
@@ -189,10 +191,13 @@ class Cache:
                 os.replace(tmp, final)
             except (OSError, RuntimeError) as e:
                 Path(tmp).unlink(missing_ok=True)
+                if isinstance(e, CacheError):  # the stage's own refusal, in its own words
+                    raise
                 if isinstance(e, OSError) and e.errno in (28, 30, 13):  # ENOSPC, EROFS, EACCES
                     raise CacheError(f"cannot write {final}: {e.strerror}") from None
                 # HDF5 reports a full disk as a failed file operation, without an errno.
-                if shutil.disk_usage(final.parent).free < 16 * 2**20:
+                if getattr(e, "errno", None) is None and \
+                        shutil.disk_usage(final.parent).free < 16 * 2**20:
                     raise CacheError(f"cannot write {final}: no space left on the device")\
                         from None
                 raise

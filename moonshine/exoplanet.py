@@ -300,28 +300,56 @@ class SpinFit:
                 **{f"{k}_std": v for k, v in self.std.items()}}
 
 
-def laplace_std(log_density, x0, steps):
-    """Standard deviations of the Laplace approximation of ``exp(log_density)`` at its
-    maximum ``x0``: ``sqrt(diag((-H)^-1))`` with ``H`` the Hessian by central differences
-    of ``steps`` (exact for a quadratic; Bishop 2006, Sec. 4.4).  An array of NaN where
-    ``-H`` is not positive definite (no maximum, or a direction the density ignores).
-    Costs ``2 n^2 + 1`` evaluations for ``n`` parameters."""
-    x0, h = np.asarray(x0, float), np.asarray(steps, float)
-    n = len(x0)
-    f0 = log_density(x0)
-    H = np.empty((n, n))
-    e = np.eye(n) * h
-    for i in range(n):
-        H[i, i] = (log_density(x0 + e[i]) - 2 * f0 + log_density(x0 - e[i])) / h[i] ** 2
-        for j in range(i + 1, n):
-            H[i, j] = H[j, i] = (log_density(x0 + e[i] + e[j]) - log_density(x0 + e[i] - e[j])
-                                 - log_density(x0 - e[i] + e[j])
-                                 + log_density(x0 - e[i] - e[j])) / (4 * h[i] * h[j])
-    try:
-        L = np.linalg.cholesky(-H)
-    except np.linalg.LinAlgError:
-        return np.full(n, np.nan)
-    return np.sqrt(np.sum(np.linalg.inv(L) ** 2, axis=0))
+def laplace_std(log_density, x0, steps, target_drop=1.0, n_adapt=4, n_newton=2):
+    """Laplace approximation of ``exp(log_density)`` near ``x0``: ``(x, std)``, the
+    maximum polished by Newton steps and ``sqrt(diag((-H)^-1))`` there (Bishop 2006,
+    Sec. 4.4), ``H`` the Hessian by central differences.
+
+    Each coordinate's step starts at ``steps`` and is rescaled, ``h sqrt(target_drop /
+    drop)``, until one step lowers the density by 0.5-2 times ``target_drop``: the
+    differences then sample the peak's own width, not a roughness below it (too small a
+    step) nor its skew (too large a step); for a quadratic every step is exact.  A Newton
+    step ``-H^-1 g`` is kept only if it stays within two steps of ``x`` (a longer one would
+    leave the neighbourhood sampled, for another peak) and raises the density (at most
+    ``n_newton``).
+    ``std`` is NaN where ``-H`` is not positive definite (no maximum, or a direction the
+    density ignores)."""
+    x, h = np.array(x0, float), np.array(steps, float)
+    n, f0 = len(x), log_density(x)
+    e = np.eye(n)
+    for newton in range(n_newton + 1):
+        for i in range(n):
+            for _ in range(n_adapt):
+                drop = f0 - 0.5 * (log_density(x + h[i] * e[i]) + log_density(x - h[i] * e[i]))
+                ratio = target_drop / drop if drop > 0 else 16.0  # flat: widen
+                if 0.5 <= ratio <= 2.0:
+                    break
+                h[i] *= float(np.clip(np.sqrt(ratio), 0.25, 4.0))
+        g, H = np.empty(n), np.empty((n, n))
+        for i in range(n):
+            up, down = log_density(x + h[i] * e[i]), log_density(x - h[i] * e[i])
+            g[i], H[i, i] = (up - down) / (2 * h[i]), (up - 2 * f0 + down) / h[i] ** 2
+            for j in range(i + 1, n):
+                a, b = h[i] * e[i], h[j] * e[j]
+                H[i, j] = H[j, i] = (log_density(x + a + b) - log_density(x + a - b)
+                                     - log_density(x - a + b)
+                                     + log_density(x - a - b)) / (4 * h[i] * h[j])
+        try:
+            L = np.linalg.cholesky(-H)
+        except np.linalg.LinAlgError:
+            return x, np.full(n, np.nan)
+        std = np.sqrt(np.sum(np.linalg.inv(L) ** 2, axis=0))
+        if newton == n_newton:
+            break
+        step = np.linalg.solve(-H, g)
+        if np.any(np.abs(step) > 2.0 * h):  # beyond the sampled neighbourhood: another peak
+            break
+        x_new = x + step
+        f_new = log_density(x_new)
+        if not f_new > f0:
+            break
+        x, f0 = x_new, f_new
+    return x, std
 
 
 class SpinLikelihood:
@@ -534,12 +562,21 @@ def estimate_spin(t_jd, y, sigma, orbit, template, grid, radius_km, brdf,
         if -res.fun > best_val:
             best, best_val = np.array(point(res.x)), float(-res.fun)
     f, eps, phi = best
-    strength = next(h[4] for h in history[::-1] if h[3] == best_val)
-    # Local uncertainty: the profiled evidence as a likelihood of the spin (flat prior),
-    # on steps well inside the peak's width in each (0.01 / T turns the spin phase by
-    # 3.6 deg over the span).
-    sd = laplace_std(lambda p: like(24.0 / p[0], float(np.clip(p[1], 0.0, 180.0)), p[2])[0],
-                     best, (0.01 / span, 0.5, 1.0))
+    # Local uncertainty: the profiled evidence as a likelihood of the spin (flat prior).
+    # An obliquity past a pole is the pole at the opposite azimuth, so the steps may cross
+    # it; at the pole itself the azimuth means nothing and only the period is described.
+    def log_ev(p):
+        eps = abs(p[1]) if p[1] <= 180.0 else 360.0 - p[1]
+        return like(24.0 / p[0], eps, p[2] + (180.0 if eps != p[1] else 0.0))[0]
+
+    x, sd = laplace_std(log_ev, best, (0.002 / span, 0.5, 1.0))
+    if np.all(np.isfinite(sd)):
+        f, eps, phi = x[0], abs(x[1]) if x[1] <= 180.0 else 360.0 - x[1], x[2]
+        phi += 180.0 if eps != x[1] else 0.0
+    else:
+        x1, sd1 = laplace_std(lambda p: log_ev([p[0], eps, phi]), [f], (0.002 / span,))
+        f, sd = x1[0], np.array([sd1[0], np.nan, np.nan])
+    best_val, strength = like(24.0 / f, eps, phi)
     std = {"period_h": float(24.0 * sd[0] / f**2), "obliquity_deg": float(sd[1]),
            "azimuth_deg": float(sd[2])}
     std = {k: (v if np.isfinite(v) else None) for k, v in std.items()}

@@ -80,21 +80,22 @@ class _Switch(Stage):
 
     base: Stage = None
     exo_sections: tuple = ()
-    exo_version: str = "1"
+    blind_version: str = "1"
 
     def fields(self, exp):
         if not is_exoplanet(exp):
             return self.base.fields(exp)
         data = section_fields(exp, self.exo_sections)
         data.update(kind=exp.kind, target_body=exp.target.body, exoplanet=True)
-        if self.exo_version != "1":  # the keys of exoplanet stages never changed stay
-            data["exo_version"] = self.exo_version
+        if self.blind_version != "1" and not exp.target.spin.known:  # other keys stay
+            data["blind_version"] = self.blind_version
         return data
 
 
-def _exoplanet_stage(name, sections, version="1"):
+def _exoplanet_stage(name, sections, blind_version="1"):
     """Register ``fn`` as the exoplanet version of the planet kind's stage ``name``;
-    ``version`` changes the keys of exoplanet experiments only."""
+    ``blind_version`` changes the keys of blind-spin experiments (``target.spin.known:
+    false``) only."""
     def register(fn):
         base = STAGES[(KIND, name)] if (KIND, name) in STAGES else STAGES[(None, name)]
 
@@ -103,7 +104,7 @@ def _exoplanet_stage(name, sections, version="1"):
 
         STAGES[(KIND, name)] = _Switch(base.name, base.version, base.upstream, base.sections,
                                        run, base=base, exo_sections=tuple(sections),
-                                       exo_version=version)
+                                       blind_version=blind_version)
         return fn
     return register
 
@@ -212,7 +213,7 @@ def _fit_inputs(exp, tr):
 
 
 @_exoplanet_stage("reconstruct", sections=("reconstruction", "grid", "target", "scene.brdf"),
-                  version="2")
+                  blind_version="3")
 def exo_reconstruct_stage(ctx, out):
     exp = ctx.exp
     base = STAGES[(KIND, "reconstruct")].base

@@ -194,6 +194,28 @@ def test_a_disk_filling_during_a_stage_write_is_one_line(tmp_path, monkeypatch, 
     assert not isinstance(raised.value, CacheError)
 
 
+def test_a_stages_own_errors_keep_their_words_on_a_full_disk(tmp_path, monkeypatch):
+    """On a nearly full disk a stage's own refusal (the transfer matrix's free-space
+    check) and an unrelated error with an errno are not turned into 'no space left'."""
+    import shutil
+    from collections import namedtuple
+
+    from moonshine.cache import check_free_space
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(10**9, 10**9 - 10**6, 10**6))
+    cache = Cache(tmp_path)
+    with pytest.raises(CacheError, match=r"1.0 MB free, the transfer matrix needs about"):
+        cache.get_or_compute("s", "a" * 64, {}, lambda f: check_free_space(
+            f.filename, 8 * 10**6, "the transfer matrix"))
+
+    def missing(f):
+        raise FileNotFoundError(2, "No such file or directory", "truth.png")
+
+    with pytest.raises(FileNotFoundError):
+        cache.get_or_compute("s", "a" * 64, {}, missing)
+
+
 def test_a_killed_runs_temporary_file_is_removed_by_the_next(tmp_path):
     """A SIGKILL leaves ``.<key>.<hex>.tmp``; the next writer of that key, holding its
     lock, removes it (another key's is left to its own writer)."""

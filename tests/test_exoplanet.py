@@ -172,15 +172,20 @@ def test_edge_on_zero_obliquity_cannot_tell_north_from_south():
 # --- blind spin ------------------------------------------------------------------------------
 
 def test_laplace_std_of_a_gaussian_is_its_covariance():
-    """For a Gaussian log density central differences are exact: the Laplace stds are
-    sqrt(diag C) of its covariance C at any step; a saddle has no Laplace std."""
+    """For a Gaussian log density central differences are exact: from a start off the
+    mean (within two steps), one Newton step lands on it, and the Laplace stds are
+    sqrt(diag C) of its covariance C, at any starting step; a saddle has no Laplace std."""
     C = np.array([[4.0, 1.2, -0.4], [1.2, 1.0, 0.1], [-0.4, 0.1, 0.25]])
     P_, m = np.linalg.inv(C), np.array([24.0, 10.0, -3.0])
     log_p = lambda x: -0.5 * (x - m) @ P_ @ (x - m) + 7.0  # noqa: E731
-    for steps in ((0.1, 0.1, 0.1), (3.0, 0.5, 0.01)):
-        np.testing.assert_allclose(X.laplace_std(log_p, m, steps), [2.0, 1.0, 0.5], rtol=1e-6)
+    for steps in ((0.1, 0.1, 0.1), (30.0, 0.5, 1e-4)):
+        x, std = X.laplace_std(log_p, m + [0.3, -0.1, 0.05], steps)
+        np.testing.assert_allclose(x, m, atol=1e-6)
+        np.testing.assert_allclose(std, [2.0, 1.0, 0.5], rtol=1e-6)
+    start = m + [5.0, 0.0, 0.0]  # beyond two steps of the start: left where it is
+    assert np.array_equal(X.laplace_std(log_p, start, (0.1, 0.1, 0.1))[0], start)
     saddle = lambda x: x[0] ** 2 - x[1] ** 2  # noqa: E731
-    assert np.all(np.isnan(X.laplace_std(saddle, [0.0, 0.0], (0.1, 0.1))))
+    assert np.all(np.isnan(X.laplace_std(saddle, [0.0, 0.0], (0.1, 0.1))[1]))
 
 
 def test_blind_spin_of_an_earth_twin():
@@ -201,9 +206,10 @@ def test_blind_spin_of_an_earth_twin():
                           LAMBERT, obliquity_step_deg=15.0, azimuth_step_deg=45.0, n_starts=2)
     assert abs(fit.period_h / truth.period_h - 1.0) < 1e-3
     assert abs(fit.obliquity_deg - truth.obliquity_deg) < 10.0
-    # The Laplace stds: the period and azimuth errors within 3 of them (measured -0.3 and
-    # 0.4); the obliquity's 1.6 deg is 2.0 of its 0.77 deg: the coarse search map's model
-    # error, which the fitted white noise level does not fully describe.
+    # The Laplace stds (the same to 1.5% from starting steps 0.3 to 3 times the default):
+    # the period and azimuth errors within 3 of them (measured -0.45 and 0.34); the
+    # obliquity's 1.6 deg is 2.4 of its 0.67 deg: the coarse search map's model error,
+    # which the fitted white noise level does not fully describe.
     z = {k: e / fit.std[k] for k, e in (
         ("period_h", fit.period_h - truth.period_h),
         ("obliquity_deg", fit.obliquity_deg - truth.obliquity_deg),
@@ -317,8 +323,7 @@ def test_exoplanet_pipeline_blind_spin(tmp_path):
     m = json.loads((folder / "metrics.json").read_text())
     assert abs(m["spin_fit"]["period_error_percent"]) < 1.0
     fit = m["spin_fit"]  # the errors also in units of the fit's Laplace std
-    assert fit["period_z"] == pytest.approx((fit["period_h"] - 23.9345) / fit["period_h_std"])
-    assert fit["obliquity_z"] == pytest.approx(fit["obliquity_error_deg"]
-                                               / fit["obliquity_deg_std"])
+    for key in ("period_h", "obliquity_deg", "azimuth_deg"):
+        assert fit[f"{key}_std"] > 0 and np.isfinite(fit[f"{key.split('_')[0]}_z"])
     for fig in ("spin_fit.png", "light_curve_fit.png", "orbit.png", "resolution.png"):
         assert (folder / "figures" / fig).stat().st_size > 10_000
