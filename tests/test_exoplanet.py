@@ -221,6 +221,38 @@ def test_blind_spin_of_an_earth_twin():
     assert truth.period_h - 0.01 < fit.apparent_period_h < synodic + 0.01
 
 
+@pytest.mark.slow
+def test_blind_spin_stds_are_calibrated_on_maps_drawn_from_the_prior():
+    """Simulation-based calibration: maps drawn from the Gaussian smoothness prior itself,
+    on the search grid (no model error), a year every 3 h at 60 dB.  Each error is within
+    3 Laplace stds (measured |z| <= 1.5 over four draws, rms 1.1, 1.0 and 0.6 for period,
+    obliquity and azimuth), so the std describes the noise; the Earth's map, which the
+    prior does not describe, keeps its obliquity bias (+0.7, +0.9 deg, z 1.9, 2.2)."""
+    from moonshine.inference.priors import gaussian_precision
+
+    o = X.Orbit(period_days=365.256, periastron_jd=T0 + 2.0, eccentricity=0.0167,
+                inclination_deg=60.0, periastron_deg=102.9)
+    truth = X.Spin(23.9345, T0, obliquity_deg=23.44, azimuth_deg=30.0)
+    grid = LatLonGrid(24, 12)
+    t = T0 + np.arange(0.0, 365.0, 3.0 / 24.0)
+    A = X.transfer_matrix(t, o, truth, grid, 6371.0, LAMBERT)
+    Q = gaussian_precision(*grid.differences())
+    ev, V = np.linalg.eigh(np.asarray(Q.todense()) + 1e-6 * np.eye(grid.n_pix))
+    z = []
+    for seed in range(4):
+        rng = np.random.default_rng(100 + seed)
+        draw = V @ (rng.standard_normal(grid.n_pix) / np.sqrt(ev))
+        x = 0.3 + 0.08 * (draw - draw.mean()) / draw.std()
+        y_clean = A @ x
+        y = y_clean + rng.standard_normal(len(t)) * y_clean.max() / 1e3
+        fit = X.estimate_spin(t, y, y_clean.max() / 1e3, o, X.Spin(1.0, T0), grid, 6371.0,
+                              LAMBERT, obliquity_step_deg=10.0, azimuth_step_deg=30.0)
+        z.append([(fit.period_h - truth.period_h) / fit.std["period_h"],
+                  (fit.obliquity_deg - truth.obliquity_deg) / fit.std["obliquity_deg"],
+                  (fit.azimuth_deg - truth.azimuth_deg) / fit.std["azimuth_deg"]])
+    assert np.max(np.abs(z)) < 3.0, z
+
+
 def test_spin_likelihood_profile_equals_dense_evidence_with_per_point_sigma():
     """The profiled evidence equals max over (s, alpha) of the dense Gaussian
     log N(y; 0, s^2 R + (s^2/alpha) A Q'^-1 A^T), R = diag(r^2) from per-point sigma
