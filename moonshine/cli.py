@@ -200,10 +200,9 @@ def _result_summary(path):
     if "psnr_db" in m and "pearson_r" in m:
         head += f"PSNR {num(m['psnr_db'], '.2f')} dB, r = {num(m['pearson_r'], '.3f')}"
         head += _pooled_bands(m, Path(path).parent / "reconstruction.h5")
-        if "n_pixels_seen" in m:
+        if "n_pixels_scored" in m:
             head += (f" over the {m['n_pixels_scored']} pixels scored ({m['n_pixels_seen']} "
-                     f"of {m['n_pixels']} seen)" if "n_pixels_scored" in m else
-                     f" ({m['n_pixels_seen']} of {m['n_pixels']} pixels seen)")
+                     f"of {m['n_pixels']} seen)")
         if "uniform_fit" in m:
             head += (" (a uniform map fitted to the data: "
                      f"{num(m['uniform_fit']['psnr_db'], '.2f')} dB)")

@@ -205,6 +205,7 @@ def evaluate(section, psnr_db_list, seed):
                     "pearson_r": pearson_r(xh, x_true),
                     "ssim": ssim(xh, x_true, grid, data_range=float(np.max(x_true))),
                     "n_pixels_seen": int(np.count_nonzero(coverage[name])),
+                    "n_pixels_scored": int(grid.n_pix),  # every direction, seen or not
                     "snr_db": float(20 * np.log10(clean[name].max() / sigma)),
                     "sigma": float(sigma), **info, "seconds": dt,
                 })
@@ -217,7 +218,7 @@ def evaluate(section, psnr_db_list, seed):
     }
     if recon:  # the top-level scores (moonshine table) are the first reconstruction's
         first = recon[0]
-        for key in ("psnr_db", "pearson_r", "ssim", "n_pixels_seen"):
+        for key in ("psnr_db", "pearson_r", "ssim", "n_pixels_seen", "n_pixels_scored"):
             metrics[key] = first[key]
         metrics["headline_run"] = (f"{first['scene']}, {first['noise_psnr_db']:g} dB, "
                                    f"{first['prior']} prior: the first of {len(recon)} "

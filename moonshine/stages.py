@@ -1191,7 +1191,7 @@ def _remove(path):
 
 # --- sculpture ----------------------------------------------------------------------
 
-@stage("sculpture", "7", sections=("sculpture", "noise"))
+@stage("sculpture", "8", sections=("sculpture", "noise"))
 def sculpture_stage(ctx, out):
     """Sec. 2 / Fig. 1: transfer spectra and reconstructions of synthetic scenes."""
     from .sculpture_analysis import run as run_sculpture

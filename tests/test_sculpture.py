@@ -176,7 +176,7 @@ def test_run_small(tmp_path):
     for r in spec:
         assert {"energy_first9", "effective_rank", "condition_number", "light_per_pixel"} <= set(r)
     # The top-level scores (`moonshine table`) say which of the runs they are.
-    for key in ("psnr_db", "pearson_r", "ssim", "n_pixels_seen"):
+    for key in ("psnr_db", "pearson_r", "ssim", "n_pixels_seen", "n_pixels_scored"):
         assert m[key] == rec[0][key]
     assert all(0 < r["n_pixels_seen"] <= m["n_pixels"] for r in rec)
     # reconstruction.h5 holds the maps scored: PSNR by hand, 20 log10(peak / rms error).
