@@ -201,7 +201,8 @@ def _result_summary(path):
         head += f"PSNR {num(m['psnr_db'], '.2f')} dB, r = {num(m['pearson_r'], '.3f')}"
         head += _pooled_bands(m, Path(path).parent / "reconstruction.h5")
         if "n_pixels_scored" in m:
-            head += (f" over the {m['n_pixels_scored']} pixels scored ({m['n_pixels_seen']} "
+            # means over realizations may be fractional
+            head += (f" over the {m['n_pixels_scored']:g} pixels scored ({m['n_pixels_seen']:g} "
                      f"of {m['n_pixels']} seen)")
         if "uniform_fit" in m:
             head += (" (a uniform map fitted to the data: "

@@ -376,6 +376,7 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
     random_runs = [r for r in runs if r["variant"] == "random"]
     metrics = {**{k: runs[0][k] for k in ("mean_posterior_std", "psnr_db", "pearson_r", "ssim",
                                            "n_observations")},
+               "headline_run": f"{S.run_label(runs[0])} {runs[0]['unit']}",
                "budget": int(budget), "unit": unit, "criterion": cfg.criterion,
                "criterion_words": {"A": "A-optimal: trace of the posterior covariance",
                                    "D": "D-optimal: log det of the posterior covariance"}

@@ -897,7 +897,7 @@ def write_fits(path, grid, x, band_names, what, body, twin=False):
     return path
 
 
-@stage("report", "16", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
+@stage("report", "17", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
                                  "reconstruct"), sections=("output",))
 def report_stage(ctx, out):
     import time
@@ -940,6 +940,7 @@ def report_stage(ctx, out):
                "seconds": seconds, "report_key": ctx.keys[ctx.name], **provenance(exp)}
     if len(runs) > 1:
         metrics["runs"] = runs
+        metrics["headline_run"] = run_label(runs[0])  # the top level is runs[0]'s
     # of the first noise level's data (with clouds, the cloudy data (e) and (f) invert)
     metrics["uniform_fit"] = uniform_fit(json.loads(rc.attrs["uniform_level"]), x_true, grid,
                                          coverage)
@@ -1007,6 +1008,17 @@ def write_products(folder, exp, grid, bands, datasets, **attrs):
     if exp.output.fits:
         write_fits_maps(folder, grid, datasets["x_hat"], datasets["x_std"], datasets["x_true"],
                         bands, exp.scene.body, twin=exp.target.orbit is not None)
+
+
+def run_label(run):
+    """A run of ``metrics['runs']`` in words, e.g. ``"random n=10, 60 dB"``, from the
+    fields that tell the runs apart, and how many noise draws its scores average."""
+    name = " ".join(filter(None, [run.get("variant") or run.get("sampling"),
+                                  f"n={run['n']}" if run.get("n") is not None else None]))
+    parts = [name, f"{run['noise_psnr_db']:g} dB" if "noise_psnr_db" in run else None]
+    if run.get("realizations", 1) > 1:
+        parts.append(f"the mean of {run['realizations']} realizations")
+    return ", ".join(filter(None, parts))
 
 
 def provenance(exp):

@@ -595,15 +595,8 @@ def lon_profile_r(x_hat, x_true, grid):
     return pearson_r(a[ok], b[ok])
 
 
-def _run_label(desc):
-    label = desc["sampling"] + (f" n={desc['n']}" if desc.get("n") is not None else "")
-    if "noise_psnr_db" in desc:
-        label += f", {desc['noise_psnr_db']:g} dB"
-    return label
-
-
 def _slug(desc):
-    return _run_label(desc).replace(" n=", "-").replace(", ", "-").replace(" ", "")
+    return S.run_label(desc).replace(" n=", "-").replace(", ", "-").replace(" ", "")
 
 
 def _contribution(A, rows, grid):
@@ -673,7 +666,7 @@ def _tables(folder, runs):
     (folder / "runs.md").write_text("\n".join(md) + "\n")
 
 
-@stage("report", "15", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
+@stage("report", "16", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
                                  "reconstruct"), sections=("output",), kinds=KIND)
 def planet_report_stage(ctx, out):
     import time
@@ -723,7 +716,7 @@ def planet_report_stage(ctx, out):
         else:
             res["strength"] = per_band[bands[0]]["strength"]
         S.warn_if_unphysical(x_hat_r[r], exp.name if len(runs) == 1 else
-                             f"{exp.name}, {_run_label(desc)}", len(rows), grid.n_pix)
+                             f"{exp.name}, {S.run_label(desc)}", len(rows), grid.n_pix)
         results.append(res)
         cover.append((cov, frac, seen, rows))
     # A blind exoplanet fit's resolution needs A at the fitted spin: its report adds it.
@@ -769,6 +762,8 @@ def planet_report_stage(ctx, out):
             "the repeats, spread: sample std, standard error of the mean, extremes")
     if len(combined) > 1:
         metrics["runs"] = combined
+    if len(combined) > 1 or n_real > 1:
+        metrics["headline_run"] = S.run_label(combined[0])
     if ident is not None:
         metrics["identifiability"] = ident[1]
 
@@ -782,7 +777,7 @@ def planet_report_stage(ctx, out):
                 from .identifiability import resolution_figure
 
                 resolution_figure(tmp / "figures" / "resolution.png", grid, ident[0],
-                                  title=f"{_run_label(ident[1]['run'])}, {ident[1]['band']}: ")
+                                  title=f"{S.run_label(ident[1]['run'])}, {ident[1]['band']}: ")
         S.write_products(tmp, exp, grid, bands,
                          {"x_hat": x_hat_r[0], "x_std": x_std_r[0], "x_true": x_true,
                           "coverage": cover[0][0], "x_hat_runs": x_hat_r, "x_std_runs": x_std_r},
@@ -854,7 +849,7 @@ def _figures(folder, exp, grid, eph, tr, ob, x_true, x_hat_r, x_std_r, runs, res
     # The truth's own range (Mars's albedo spans about 0.08-0.32): a scale from 0 would
     # leave half the grey levels unused; the colour bars' arrows mark what it clips.
     vmin, vmax = _grey_range(x_true[main])
-    labels = [_run_label(d) for _, _, d in runs]
+    labels = [S.run_label(d) for _, _, d in runs]
     # One row of maps: the truth and every run (the paper's Fig. 8 layout).
     n = len(runs) + 1
     fig, axes = plt.subplots(1, n, figsize=(3.6 * n, 2.8), constrained_layout=True,

@@ -193,6 +193,7 @@ def _combine_realizations(ctx, metrics):
                                    "extremes; maps, figures and std_calibration are of repeat 0")
     if "runs" in metrics:
         metrics["runs"] = combined
+    metrics["headline_run"] = S.run_label(combined[0])
 
 
 # --- report -------------------------------------------------------------------------

@@ -193,6 +193,8 @@ def test_three_variants_are_scored_against_the_mean_cloud_map(clouds_run):
     assert by["marginalized"]["psnr_db"] > by["iid"]["psnr_db"] + 3.0
     assert by["baseline"]["psnr_db"] > by["marginalized"]["psnr_db"]
     assert (results / "figures" / "clouds.png").stat().st_size > 0
+    assert metrics["psnr_db"] == by["marginalized"]["psnr_db"]  # the top level: (f)
+    assert metrics["headline_run"].startswith("marginalized, ")
 
 
 def test_sigma_t_takes_the_surface_from_the_data(clouds_run):

@@ -462,6 +462,10 @@ def test_realizations_report_the_mean_and_spread_of_repeats(tmp_path):
     assert "realizations" not in m1 and m3["realizations"] == 3
     assert [(r["sampling"], r["n"], r["realizations"]) for r in m3["runs"]] == [
         ("random", 8, 3), ("uniform", 16, 3)]
+    # the top level is the first run's, named
+    assert m1["headline_run"] == "random n=8, 50 dB"
+    assert m3["headline_run"] == "random n=8, 50 dB, the mean of 3 realizations"
+    assert m3["psnr_db"] == m3["runs"][0]["psnr_db"]
     for r1, r3 in zip(m1["runs"], m3["runs"], strict=True):
         per = r3["per_realization"]
         assert [p["realization"] for p in per] == [0, 1, 2]

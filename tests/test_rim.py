@@ -359,6 +359,8 @@ def test_realizations_average_independent_noise_draws(tmp_path):
         assert r3["spread"]["psnr_db"]["std"] == pytest.approx(values.std(ddof=1), abs=1e-12)
         assert len(set(np.round(values, 9))) == 3
     assert m3["psnr_db"] == m3["runs"][0]["psnr_db"]
+    assert (m1["headline_run"], m3["headline_run"]) == ("40 dB",
+                                                        "40 dB, the mean of 3 realizations")
 
 
 def test_rim_stages_built_on_generic_ones_carry_their_versions(monkeypatch):
