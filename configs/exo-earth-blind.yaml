@@ -1,6 +1,7 @@
 # The Earth twin of exo-earth.yaml with its spin unknown (beyond the paper): the
 # rotation period comes from the periodogram of the light curve, then period, obliquity
-# and pole azimuth from the Gaussian marginal likelihood (evidence) on a coarse map grid;
+# and pole azimuth from the Gaussian marginal likelihood (evidence) on a coarse map grid
+# (a joint grid of periods and poles on half its resolution, then refined);
 # the map is then reconstructed at the fitted spin (periods from 12 h: a 3 h cadence
 # samples no shorter ones with the two-term periodogram).  The spin values below only simulate
 # the light curve; the epoch and prime meridian remain the (unobservable) longitude origin.

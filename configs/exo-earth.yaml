@@ -3,6 +3,10 @@
 # 60 deg inclination, spins with the Earth's sidereal period and obliquity, and is
 # observed as a single pixel every 3 hours for one orbit.  The map is the Blue Marble
 # (no clouds), reconstructed from the reflected light curve with the sparse prior.
+# 102.9 deg is the Earth's longitude of perihelion, from its equinox; from this orbit's
+# node, with the pole's azimuth 30 deg, it puts perihelion 73 deg of orbit after the
+# northern winter solstice (the Earth's: 13 deg).  At e = 0.0167 the light curve barely
+# notices (the distance to the star changes by 3.3% either way).
 name: exo-earth
 kind: planet
 time: {start: 2010-01-01T00:00:00Z, stop: 2011-01-01T00:00:00Z, step: 3h}

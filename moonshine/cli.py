@@ -199,7 +199,7 @@ def _result_summary(path):
     head = f"{Path(path).parent}: "
     if "psnr_db" in m and "pearson_r" in m:
         head += f"PSNR {num(m['psnr_db'], '.2f')} dB, r = {num(m['pearson_r'], '.3f')}"
-        head += _pooled_bands(m, Path(path).parent / "reconstruction.h5")
+        head += _band_means(m, Path(path).parent / "reconstruction.h5")
         if "n_pixels_scored" in m:
             # means over realizations may be fractional
             head += (f" over the {m['n_pixels_scored']:g} pixels scored ({m['n_pixels_seen']:g} "
@@ -218,10 +218,9 @@ def _result_summary(path):
         f"; figures in {figures}" if figures.is_dir() else "")
 
 
-def _pooled_bands(metrics, h5_path):
-    """`` (pooled over N bands; per band a to b)`` for a result of several bands, whose
-    headline r mixes the bands' levels; else ``''``.  The bands are those of
-    ``reconstruction.h5``; the per-band r, a planet report's ``bands``."""
+def _band_means(metrics, h5_path):
+    """`` (r the mean of N bands', a to b)`` for a result of several bands; else ``''``.
+    The bands are those of ``reconstruction.h5``; the per-band r, ``metrics['bands']``."""
     import h5py
 
     try:
@@ -232,9 +231,9 @@ def _pooled_bands(metrics, h5_path):
     if n < 2:
         return ""
     per_band = metrics.get("bands") if isinstance(metrics.get("bands"), dict) else {}
-    r = [b["pearson_r"] for b in per_band.values() if b.get("pearson_r") is not None]
-    return f" (pooled over {n} bands" + (f"; per band {min(r):.3f} to {max(r):.3f})"
-                                         if r else ")")
+    r = [b["pearson_r"] for b in per_band.values()
+         if isinstance(b, dict) and b.get("pearson_r") is not None]
+    return f" (r the mean of {n} bands'" + (f", {min(r):.3f} to {max(r):.3f})" if r else ")")
 
 
 def _cache_dir(ctx, param, value):

@@ -455,6 +455,28 @@ class SpinLikelihood:
         return self.profile(self.A)
 
 
+def coarser_grid(grid):
+    """The map grid of the joint period-pole scan: ``grid`` at half its resolution."""
+    from .grids import HealpixGrid, LatLonGrid
+
+    if grid.kind == "healpix":
+        return HealpixGrid(max(grid.nside // 2, 1))
+    return LatLonGrid(max(grid.n_lon // 2, 4), max(grid.n_lat // 2, 2))
+
+
+def _local_maxima(ev):
+    """Flat indices of the cells of ``ev`` (frequency, obliquity, azimuth) at least as
+    high as their neighbours (azimuth wraps), best first, a value (a pole's azimuths)
+    once."""
+    from scipy.ndimage import maximum_filter
+
+    peak = maximum_filter(ev, size=3, mode=("nearest", "nearest", "wrap"))
+    flat = np.flatnonzero((ev == peak).ravel() & np.isfinite(ev.ravel()))
+    flat = flat[np.argsort(ev.ravel()[flat])[::-1]]
+    _, first = np.unique(ev.ravel()[flat], return_index=True)
+    return flat[np.sort(first)]
+
+
 def estimate_spin(t_jd, y, sigma, orbit, template, grid, radius_km, brdf,
                   period_range_h=(4.0, 200.0), obliquity_step_deg=15.0, azimuth_step_deg=45.0,
                   scan_step=0.1, n_starts=3, refine=True, progress=None):
@@ -466,16 +488,21 @@ def estimate_spin(t_jd, y, sigma, orbit, template, grid, radius_km, brdf,
        the phase curve (:func:`periodogram`).  The apparent photometric frequency of
        reflected light lies between the sidereal and the synodic ones (which differ by
        the orbital frequency ``1/P_orb``), so it fixes the period only to ~``1/P_orb``.
-    2. A grid over obliquity (0..180 deg, retrograde included, by
-       ``obliquity_step_deg``) and azimuth (by ``azimuth_step_deg``) at ``f_app``.
-    3. From each of the ``n_starts`` best grid cells, a scan of the sidereal frequency
-       over ``f_app +- 1.25 / P_orb`` on steps of ``scan_step / T`` (``T``: the span
-       of the light curve; a step moves the spin phase by ``360 * scan_step`` degrees
-       over the span).  At a wrong obliquity the likelihood in the period is rough
-       (many local maxima); near the right one it has a single sharp peak.
-    4. The angle grid again at the best frequency, then (``refine``) Nelder-Mead on
-       (frequency, obliquity, azimuth) from each of its ``n_starts`` best cells; the
-       highest evidence wins.
+    2. A joint grid over the sidereal frequency (``f_app +- 1.25 / P_orb`` on steps of
+       ``scan_step / T``, ``T`` the span of the light curve: a step moves the spin phase
+       by ``360 * scan_step`` degrees over the span; above ``f_app - 0.25 / P_orb`` for a
+       prograde pole, below ``f_app + 0.25 / P_orb`` for a retrograde one), the obliquity
+       (0..180 deg, by ``obliquity_step_deg``) and the azimuth (by
+       ``azimuth_step_deg``), evaluated on ``grid`` at half its resolution
+       (:func:`coarser_grid`).  Jointly, because at a wrong frequency the ranking of
+       poles is meaningless (and the reverse): searching one at the other's guess lands
+       in another peak with a log evidence hundreds of nats below the truth's, in three
+       of four ordinary spins tried (obliquity 10-45 deg, any azimuth), where the joint
+       grid's best cell was next to the truth in all four.
+    3. The pole grid on ``grid`` itself at the frequency of the joint grid's best local
+       maximum, then (``refine``) Nelder-Mead on (frequency, obliquity, azimuth) on
+       ``grid`` from the ``n_starts`` best local maxima of each grid, restarted on a
+       smaller simplex while that gains; the highest evidence wins.
 
     ``template`` (a :class:`Spin`) supplies the gauge that a light curve cannot fix: the
     epoch and the prime meridian angle (the longitude origin of the map); its period and
@@ -489,6 +516,7 @@ def estimate_spin(t_jd, y, sigma, orbit, template, grid, radius_km, brdf,
     t = np.asarray(t_jd, float)
     span = t.max() - t.min()
     like = SpinLikelihood(t, y, sigma, orbit, template, grid, radius_km, brdf)
+    coarse = SpinLikelihood(t, y, sigma, orbit, template, coarser_grid(grid), radius_km, brdf)
     # The phase curve of a uniform planet does not depend on the spin.
     trend = transfer_matrix(t, orbit, template, grid, radius_km, brdf).sum(axis=1)
     freq, power = periodogram(t, y, sigma, period_range_h, trend=trend)
@@ -496,7 +524,7 @@ def estimate_spin(t_jd, y, sigma, orbit, template, grid, radius_km, brdf,
     history = []
     bar = progress or (lambda n=1: None)
 
-    def score(f, eps, phi):
+    def score(f, eps, phi, like=like):
         val, strength = like(24.0 / f, eps, phi)
         history.append((float(f), float(eps), float(phi), val, strength))
         bar(1)
@@ -519,48 +547,59 @@ def estimate_spin(t_jd, y, sigma, orbit, template, grid, radius_km, brdf,
 
     obliquities = np.arange(0.0, 180.0 + 1e-9, obliquity_step_deg)
     azimuths = np.arange(0.0, 360.0 - 1e-9, azimuth_step_deg)
-
-    def angle_grid(f):
-        ev = np.full((len(obliquities), len(azimuths)), -np.inf)
-        for a, eps in enumerate(obliquities):
-            for b, phi in enumerate(azimuths):
-                if eps in (0.0, 180.0) and b > 0:  # a pole on the orbit normal has no azimuth
-                    ev[a, b] = ev[a, 0]
-                else:
-                    ev[a, b] = score(f, eps, phi)
-        return ev
-
-    ev0 = angle_grid(f_app)
-    flat = np.unique(ev0.ravel())[::-1][:n_starts]  # distinct values: poles counted once
-    starts = [np.unravel_index(np.flatnonzero(ev0.ravel() == v)[0], ev0.shape) for v in flat]
     step = scan_step / span
     n_half = int(np.ceil(1.25 / orbit.period_days / step))
     f_scan = f_app + step * np.arange(-n_half, n_half + 1)
     f_scan = f_scan[f_scan > 0]
-    scans = np.array([[score(f, obliquities[a], azimuths[b]) for f in f_scan]
-                      for a, b in starts])
-    f_best = float(f_scan[np.unravel_index(np.argmax(scans), scans.shape)[1]])
-    ev1 = angle_grid(f_best)
-    flat = np.unique(ev1.ravel())[::-1][:n_starts if refine else 1]
-    cells = [np.unravel_index(np.flatnonzero(ev1.ravel() == v)[0], ev1.shape) for v in flat]
+    ev = np.full((len(f_scan), len(obliquities), len(azimuths)), -np.inf)
+    margin = 0.25 / orbit.period_days
+    for i, f in enumerate(f_scan):
+        for a, eps in enumerate(obliquities):
+            # The synodic frequency is the sidereal one -1/P_orb (prograde) or +1/P_orb
+            # (retrograde), and the apparent one lies between them.
+            if (eps < 90.0 and f < f_app - margin) or (eps > 90.0 and f > f_app + margin):
+                continue
+            for b, phi in enumerate(azimuths):
+                if eps in (0.0, 180.0) and b > 0:  # a pole on the orbit normal has no azimuth
+                    ev[i, a, b] = ev[i, a, 0]
+                else:
+                    ev[i, a, b] = score(f, eps, phi, like=coarse)
+    peaks = [np.unravel_index(k, ev.shape) for k in _local_maxima(ev)[:n_starts]]
+    # The poles at the best peak's frequency on the search map itself: its peaks may lie
+    # a coarse cell away from the half-resolution map's.
+    f_best = f_scan[peaks[0][0]]
+    ev1 = np.full(ev.shape[1:], -np.inf)
+    for a, eps in enumerate(obliquities):
+        for b, phi in enumerate(azimuths):
+            ev1[a, b] = ev1[a, 0] if eps in (0.0, 180.0) and b > 0 else score(f_best, eps, phi)
+    cells = [np.unravel_index(k, ev1.shape) for k in _local_maxima(ev1[None])[:n_starts]]
+    starts = [(f_scan[i], obliquities[a], azimuths[b]) for i, a, b in peaks]
+    starts += [(f_best, obliquities[a], azimuths[b]) for a, b in cells
+               if (f_best, obliquities[a], azimuths[b]) not in starts]
     a, b = cells[0]
-    best = np.array([f_best, obliquities[a], azimuths[b]])
-    best_val = float(ev1[a, b])
-    scale = np.array([step, obliquity_step_deg / 2, azimuth_step_deg / 2])
-    for a, b in cells if refine else ():
-        start = np.array([f_best, obliquities[a], azimuths[b]])
+    best, best_val = np.array([f_best, obliquities[a], azimuths[b]]), float(ev1[a, b])
+    scale0 = np.array([step, obliquity_step_deg / 2, azimuth_step_deg / 2])
+    for start in starts if refine else ():
+        start, val = np.array(start), -np.inf
+        # The peak is narrow (a degree at 60 dB) and a simplex collapses short of it:
+        # restarted on a finer simplex from where it stopped, while that gains.
+        for shrink in (1.0, 0.25, 0.0625):
+            scale = scale0 * shrink
 
-        def point(p, start=start):
-            return (start[0] + p[0] * scale[0],
-                    float(np.clip(start[1] + p[1] * scale[1], 0.0, 180.0)),
-                    start[2] + p[2] * scale[2])
+            def point(p, start=start, scale=scale):
+                return (start[0] + p[0] * scale[0],
+                        float(np.clip(start[1] + p[1] * scale[1], 0.0, 180.0)),
+                        start[2] + p[2] * scale[2])
 
-        res = minimize(lambda p, point=point: -score(*point(p)), np.zeros(3),
-                       method="Nelder-Mead",
-                       options={"xatol": 0.02, "fatol": 0.5, "maxfev": 60,
-                                "initial_simplex": np.vstack([np.zeros(3), np.eye(3)])})
-        if -res.fun > best_val:
-            best, best_val = np.array(point(res.x)), float(-res.fun)
+            res = minimize(lambda p, point=point: -score(*point(p)), np.zeros(3),
+                           method="Nelder-Mead",
+                           options={"xatol": 0.02, "fatol": 0.5, "maxfev": 60,
+                                    "initial_simplex": np.vstack([np.zeros(3), np.eye(3)])})
+            if -res.fun <= val + 0.5:
+                break
+            start, val = np.array(point(res.x)), float(-res.fun)
+        if val > best_val:
+            best, best_val = start, val
     f, eps, phi = best
     # Local uncertainty: the profiled evidence as a likelihood of the spin (flat prior).
     # An obliquity past a pole is the pole at the opposite azimuth, so the steps may cross
@@ -584,7 +623,9 @@ def estimate_spin(t_jd, y, sigma, orbit, template, grid, radius_km, brdf,
                    azimuth_deg=float(phi % 360.0), log_evidence=best_val, strength=strength,
                    apparent_period_h=24.0 / f_app, periodogram=(freq, power),
                    harmonics=(24.0 / np.array(candidates), np.array(harmonic_ev)),
-                   period_scan=(24.0 / f_scan, scans,
-                                [(float(obliquities[a]), float(azimuths[b])) for a, b in starts]),
-                   angle_scan=(obliquities, azimuths, ev1), n_evaluations=like.n_evaluations,
+                   period_scan=(24.0 / f_scan, np.array([ev[:, a, b] for _, a, b in peaks]),
+                                [(float(obliquities[a]), float(azimuths[b]))
+                                 for _, a, b in peaks]),
+                   angle_scan=(obliquities, azimuths, ev1),
+                   n_evaluations=like.n_evaluations + coarse.n_evaluations,
                    history=history, std=std)

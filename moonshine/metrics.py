@@ -1,7 +1,8 @@
 """Reconstruction quality: PSNR, Pearson r and SSIM of maps against a truth.
 
 Maps are ``(n_pix,)`` or ``(n_bands, n_pix)`` in grid pixel order, with values on
-the albedo scale (peak 1).  ``mask`` (n_pix,) selects the pixels scored, usually
+the albedo scale (peak 1).  PSNR pools the bands' squared errors; r and SSIM are means
+of the bands'.  ``mask`` (n_pix,) selects the pixels scored, usually
 those the observations see (:func:`coverage_mask`); all bands share it.
 """
 
@@ -49,7 +50,17 @@ def psnr_db(x_hat, x_true, mask=None, peak=1.0):
 
 
 def pearson_r(x_hat, x_true, mask=None):
-    """Pearson correlation over masked pixels of all bands."""
+    """Pearson correlation over masked pixels; of several bands, the mean of the bands'.
+
+    Pooling the bands' values would reward their different mean levels: a map holding
+    only each band's mean scores r = 0.95 pooled over Mars's 13 bands, whose own
+    correlations are 0.5-0.6.
+    """
+    x_hat, x_true = np.atleast_2d(np.asarray(x_hat, float)), np.atleast_2d(
+        np.asarray(x_true, float))
+    if len(x_hat) > 1:
+        return float(np.mean([pearson_r(a, b, mask) for a, b in zip(x_hat, x_true,
+                                                                     strict=True)]))
     a, b = _select(x_hat, x_true, mask)
     if a.size < 2:
         return float("nan")
@@ -126,7 +137,9 @@ def std_calibration(x_hat, x_std, x_true, mask=None):
     with a usable std; None for none.
     """
     a, t = _select(x_hat, x_true, mask)
-    std = _select(x_std, x_true, mask)[0]
+    # one std map may serve every band
+    std = _select(np.broadcast_to(np.atleast_2d(x_std), np.atleast_2d(x_hat).shape), x_true,
+                  mask)[0]
     ok = np.isfinite(std) & (std > 0)
     if not ok.any():
         return {"within_1_std": None, "within_2_std": None, "rms_z": None, "n": 0}

@@ -7,9 +7,9 @@ A CSV file (UTF-8), one measurement per line::
     # comments and blank lines are ignored
     utc,observatory,band,magnitude,uncertainty
     1963-02-04T21:30:00Z,le-houga,V,-1.352,0.0098
-    1963-02-04T21:30:00Z,le-houga,730nm,,          # a gap: this band was not measured
+    1963-02-04T21:30:00Z,le-houga,730nm,,
 
-Columns are named by the header line (the first line that is not a comment), in any
+The second row is a gap: that band was not measured.  Columns are named by the header line (the first line that is not a comment), in any
 order: ``utc`` (ISO 8601 with a time of day, UTC unless it states an offset; inside
 the DE421 span), ``observatory`` (a site of :data:`moonshine.ephemeris.SITES` --
 ``boyden``, ``le-houga``, ``boston``, ``mauna-loa`` --, ``geocenter``, or a site the
@@ -184,6 +184,8 @@ def _number(text):
     t = text.strip()
     if t.lower() in _MISSING:
         return None
+    if "_" in t:  # float() reads 1_352 as 1352: a typo, not a number
+        raise ValueError(t)
     return float(t)
 
 
@@ -247,6 +249,9 @@ def _check_row(rec, bands, sites):
         return None, (f"magnitude {mag:g} is outside {MAGNITUDE_RANGE[0]:g} to "
                       f"{MAGNITUDE_RANGE[1]:g} (brighter than the Sun, or fainter than "
                       "anything measured)")
+    if mag is not None and mag <= SOLAR_MAGNITUDES[band]:  # what the flux check says
+        return None, (f"magnitude {mag:g} is not fainter than the Sun's at 1 AU "
+                      f"({band} {SOLAR_MAGNITUDES[band]:.2f})")
     if unc is not None and unc <= 0:
         return None, f"uncertainty {unc:g} must be > 0"
     has_value = mag is not None or flux is not None
@@ -308,7 +313,10 @@ def read_photometry(path, bands, strict=False, span=None, sites=()):
         b.lower(): b for b in bands if lower.count(b.lower()) == 1 and b.lower() not in bands}
     header = None
     rows, problems, outside, seen = [], [], [], {}
-    for number, raw in enumerate(text.splitlines(), 1):
+    # Lines end at newlines only: str.splitlines also splits at \f, \x1c-\x1e, U+2028,
+    # which would shift every later line number.
+    lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
+    for number, raw in enumerate(lines, 1):
         if not raw.strip() or raw.lstrip().startswith("#"):
             continue
         try:

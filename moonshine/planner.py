@@ -448,9 +448,15 @@ def comparison_table(runs):
         head = "Random draws: mean +- standard deviation over the draws.\n\n" + head
     counts = {r["n_observations"] for r in runs}
     if runs and runs[0].get("unit") == "nights" and len(counts) > 1:
+        planned = [r["n_observations"] for r in runs if r["variant"] == "planned"]
+        others = [r["n_observations"] for r in runs if r["variant"] != "planned"]
+        longer = ""
+        if planned and others:  # said from the counts, which go either way
+            more = "more" if planned[0] > np.mean(others) else "fewer"
+            longer = (f" (the planned nights hold {more} than the others' mean, "
+                      f"{planned[0]} against {np.mean(others):.4g})")
         head = ("A budget of nights: each design observes every time of its nights, so the "
-                "designs hold different numbers of observations (the planned nights tend to "
-                "be the longer ones).\n\n" + head)
+                f"designs hold different numbers of observations{longer}.\n\n" + head)
     lines = []
     for name in ("planned", "random", "uniform"):
         rs = [r for r in runs if r["variant"] == name]

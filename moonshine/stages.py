@@ -938,6 +938,11 @@ def report_stage(ctx, out):
                "prior": exp.reconstruction.prior,
                "strength_method": diags[0]["strength_method"],
                "seconds": seconds, "report_key": ctx.keys[ctx.name], **provenance(exp)}
+    if len(exp.scene.bands) > 1:  # the top level's r and SSIM are means of these
+        from .metrics import map_metrics
+
+        metrics["bands"] = {b: map_metrics(headline[i], x_true[i], grid, seen)
+                            for i, b in enumerate(exp.scene.bands)}
     if len(runs) > 1:
         metrics["runs"] = runs
         metrics["headline_run"] = run_label(runs[0])  # the top level is runs[0]'s

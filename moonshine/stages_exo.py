@@ -213,7 +213,7 @@ def _fit_inputs(exp, tr):
 
 
 @_exoplanet_stage("reconstruct", sections=("reconstruction", "grid", "target", "scene.brdf"),
-                  blind_version="3")
+                  blind_version="4")
 def exo_reconstruct_stage(ctx, out):
     exp = ctx.exp
     base = STAGES[(KIND, "reconstruct")].base
@@ -303,10 +303,13 @@ def exo_report_stage(ctx, out):
     def build(tmp):
         staging = tmp / "planet"
         base.run(replace(ctx, results_dir=staging), None)
+        blind = "spin_fits" in rc.attrs
         for item in staging.iterdir():
             if item.name == "figures":
                 for fig in item.iterdir():
-                    fig.rename(tmp / "figures" / fig.name)
+                    # its prediction uses A at the true spin; light_curve_fit.png replaces it
+                    if not (blind and fig.name == "light_curve.png"):
+                        fig.rename(tmp / "figures" / fig.name)
             elif item.name != "metrics.json":
                 item.rename(tmp / item.name)
         metrics = json.loads((staging / "metrics.json").read_text())
@@ -314,7 +317,7 @@ def exo_report_stage(ctx, out):
         spin_true = json.loads(eph.attrs["spin"])
         metrics.update(orbit=json.loads(eph.attrs["orbit"]), spin_true=spin_true)
         ident = None
-        if "spin_fits" in rc.attrs:
+        if blind:
             fits = json.loads(rc.attrs["spin_fits"])
             f0 = fits[0]
             metrics["spin_fit"] = {
@@ -425,8 +428,8 @@ def _spin_figure(path, rc, fit, truth):
     axes[1].set_xlabel("sidereal period (h)", fontsize=8)
     axes[1].set_ylabel("log evidence - max", fontsize=8)
     pm = f" +- {fit['period_h_std']:.1g}" if fit.get("period_h_std") else ""
-    axes[1].set_title(f"period scan: fit {fit['period_h']:.5f}{pm} h (error "
-                      f"{fit['period_error_percent']:+.4f}%)", fontsize=9)
+    axes[1].set_title(f"period scan (half-resolution map): fit {fit['period_h']:.5f}{pm} h "
+                      f"(error {fit['period_error_percent']:+.4f}%)", fontsize=9)
     axes[1].legend(fontsize=6)
     obl, az = rc["angle_scan_obliquity_deg"][:], rc["angle_scan_azimuth_deg"][:]
     ev = rc["angle_scan_log_evidence"][:]

@@ -504,16 +504,19 @@ def band_normal_equations(A, rows, y, sigma):
     from .inference.gaussian import accumulate
 
     z = (y / sigma)[None, :]
+    # whitening moves the noise covariance diag(sigma^2) into the evidence's log det
+    logdet = 2.0 * float(np.sum(np.log(sigma)))
     if len(rows) < A.shape[1]:  # at most one n_pix x n_pix block in memory
         B = np.asarray(A[rows], float) / sigma[:, None]
-        return replace(accumulate([(slice(None), B)], z, np.ones(1)), B=B, z=z.T)
+        return replace(accumulate([(slice(None), B)], z, np.ones(1)), B=B, z=z.T,
+                       logdet_C0=logdet)
 
     def chunks():
         for lo in range(0, len(rows), 4096):
             sl = slice(lo, min(lo + 4096, len(rows)))
             yield sl, np.asarray(A[rows[sl]], float) / sigma[sl, None]
 
-    return accumulate(chunks(), z, np.ones(1))
+    return replace(accumulate(chunks(), z, np.ones(1)), logdet_C0=logdet)
 
 
 def write_runs(out, x_hat, x_std, n_used, runs, diags):
@@ -527,7 +530,7 @@ def write_runs(out, x_hat, x_std, n_used, runs, diags):
     out.attrs["diagnostics"] = json.dumps(S._json_safe(diags))
 
 
-@stage("reconstruct", "5", upstream=("transfer", "observe"),
+@stage("reconstruct", "6", upstream=("transfer", "observe"),
        sections=("reconstruction", "grid"), kinds=KIND)
 def planet_reconstruct_stage(ctx, out):
     exp = ctx.exp

@@ -190,7 +190,8 @@ def _combine_realizations(ctx, metrics):
     metrics["realization_rule"] = ("repeat j >= 1 draws the noise of level k from "
                                    "default_rng([noise.seed, k, j]); metrics are means over the "
                                    "repeats, spread: sample std, standard error of the mean, "
-                                   "extremes; maps, figures and std_calibration are of repeat 0")
+                                   "extremes; maps, figures, std_calibration and bands are of "
+                                   "repeat 0")
     if "runs" in metrics:
         metrics["runs"] = combined
     metrics["headline_run"] = S.run_label(combined[0])

@@ -65,6 +65,8 @@ BAD = [
     ("psnr high", lambda d: d.update(noise={"psnr_db": "high"}), "noise.psnr_db"),
     ("stop before start", lambda d: d["time"].update(stop="2010-02-19T00:00:00Z"), "time"),
     ("outside DE421", lambda d: d["time"].update(start="1850-01-01T00:00:00Z"), "time.start"),
+    ("out of the calendar", lambda d: d["time"].update(start="0001-01-01T00:30:00+01:00"),
+     "time.start"),
     ("unknown site", lambda d: d.update(observer={"site": "paris"}), "observer.site"),
     ("unknown prior", lambda d: d.update(reconstruction={"prior": "tv"}),
      "reconstruction.prior"),
@@ -387,6 +389,29 @@ def test_kind_defaults_for_observability():
     lim = exp.resolved_observability()
     assert (lim.min_target_altitude_deg, lim.max_sun_altitude_deg) == (20.0, -12.0)
     assert lim.max_illuminated_fraction is None
+
+
+def test_mars_defaults_to_minnaert_and_its_band_truth_warns_under_another_brdf():
+    """Issue #8: Mars is Minnaert k = 0.72 unless the scene says otherwise; its band truth
+    maps are calibrated for that law, which another BRDF is told."""
+    import warnings
+
+    def scene(**kw):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            exp = config.Experiment.model_validate({
+                **GOOD, "kind": "planet", "target": {"body": "mars"},
+                "scene": {"body": "mars", **kw}})
+        return exp.scene, [str(w.message) for w in caught]
+
+    s, said = scene(bands=["V"])
+    assert (s.brdf.model, s.brdf.params) == ("minnaert", {"k": 0.72}) and not said
+    _, said = scene(bands=["V"], brdf={"model": "lambert"})
+    assert len(said) == 1 and said[0].startswith("scene.brdf: the truth maps of the Mars "
+                                                 "bands (V, ...)") and "lambert" in said[0]
+    assert not scene(bands=["gray"], brdf={"model": "lambert"})[1]  # a gray map: no scale
+    assert not scene(bands=["V"], brdf={"model": "minnaert"})[1]
+    assert config.Experiment.model_validate(GOOD).scene.brdf.model == "lambert"  # Earth
 
 
 def _sculpture_error(section):

@@ -359,3 +359,4 @@ def test_exoplanet_pipeline_blind_spin(tmp_path):
         assert fit[f"{key}_std"] > 0 and np.isfinite(fit[f"{key.split('_')[0]}_z"])
     for fig in ("spin_fit.png", "light_curve_fit.png", "orbit.png", "resolution.png"):
         assert (folder / "figures" / fig).stat().st_size > 10_000
+    assert not (folder / "figures" / "light_curve.png").exists()  # it predicts at the true spin

@@ -111,6 +111,25 @@ def test_rows_are_kept_only_when_fewer_than_pixels():
     assert (few + few).B is None  # a sum of row sets keeps no rows
 
 
+@pytest.mark.parametrize("n_rows", [14, 60])
+def test_rows_of_their_own_sigma_give_the_dense_marginal_likelihood(n_rows):
+    """A planet band whitened row by row (fewer rows than pixels, kept; or more):
+    its evidence is log N(y; 0, diag(sigma^2) + A (alpha Q')^-1 A^T), the noise
+    covariance's log det included."""
+    rng = np.random.default_rng(3)
+    grid = LatLonGrid(6, 4)
+    A = rng.random((n_rows, grid.n_pix))
+    sigma = 0.01 + 0.2 * rng.random(n_rows)
+    y = A @ rng.random(grid.n_pix) + sigma * rng.normal(size=n_rows)
+    ne = band_normal_equations(A, np.arange(n_rows), y, sigma)
+    Qp, _ = prior_precision(gaussian_precision(*grid.differences()), 0.01)
+    spec = EvidenceSpectrum.from_normal_equations(ne, Qp)
+    for alpha in (1e-2, 3.0):
+        cov_y = A @ np.linalg.inv(alpha * Qp) @ A.T + np.diag(sigma**2)
+        ref = multivariate_normal(np.zeros(n_rows), cov_y).logpdf(y)
+        assert np.isclose(spec.log_evidence(alpha)[0, 0], ref, rtol=1e-9)
+
+
 def test_split_keeps_the_data_of_its_bands():
     _, _, _, _, ne = few_rows()
     one = _split(ne, 1, 1)

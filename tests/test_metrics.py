@@ -38,6 +38,21 @@ def test_pearson_matches_scipy_and_limits():
     assert np.isclose(pearson_r(a, -a), -1.0)
 
 
+def test_pearson_of_several_bands_is_the_mean_of_the_bands():
+    """Three bands at mean levels 0.05, 0.2 and 0.6 with independent structure: r is the
+    mean of the bands' scipy r, and a map of the bands' means alone scores 0 (pooled,
+    it would score about 0.95)."""
+    rng = np.random.default_rng(1)
+    truth = np.array([0.05, 0.2, 0.6])[:, None] + 0.02 * rng.standard_normal((3, 200))
+    est = truth + 0.02 * rng.standard_normal((3, 200))
+    mask = rng.random(200) < 0.7
+    expect = np.mean([pearsonr(est[b, mask], truth[b, mask])[0] for b in range(3)])
+    assert np.isclose(pearson_r(est, truth, mask), expect)
+    means = truth.mean(axis=1, keepdims=True) + 1e-3 * rng.standard_normal((3, 200))
+    assert abs(pearson_r(means, truth)) < 0.2
+    assert pearsonr(means.ravel(), truth.ravel())[0] > 0.9
+
+
 def direct_ssim(x, y, sigma=1.5, radius=5, c1=1e-4, c2=9e-4):
     """SSIM by explicit loops: Gaussian weights, latitude mirrored, longitude wrapped."""
     n_lat, n_lon = x.shape
@@ -150,6 +165,9 @@ def test_std_calibration_exact_case_and_gaussian_fractions():
     parts = [std_calibration(est[b], std[b] * (1 + b), np.zeros(20_000)) for b in range(3)]
     whole = std_calibration(est, std * np.arange(1, 4)[:, None], np.zeros_like(est))
     assert pool_std_calibrations(parts + [{"n": 0}]) == pytest.approx(whole)
+    # One std map for every band: as if repeated per band.
+    one = std_calibration(est, std[0], np.zeros_like(est))
+    assert one == std_calibration(est, np.broadcast_to(std[0], est.shape), np.zeros_like(est))
 
 
 def test_summarize_realizations_means_and_spread():

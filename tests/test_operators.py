@@ -195,6 +195,7 @@ def test_auto_strength_matches_evidence_maximum(problem):
     assert cg.strength == pytest.approx(best, rel=0.02)  # measured: -0.45%
     exact = gaussian_posterior(ne, Q, cg.strength)
     assert np.linalg.norm(cg.mean - exact.mean) < 1e-5 * np.linalg.norm(exact.mean)
+    assert np.isnan(cg.kappa)  # a warm-started final CG has no trustworthy Ritz value
 
 
 def test_sparse_cg_reproduces_cholesky_irls(problem):

@@ -87,11 +87,17 @@ BAD_CASES = [  # (row, expected reason fragment)
     ("1963-02-04T21:30:00Z,le-houga,501nm,-1.3,2e-11,0.01", "magnitude or flux, not both"),
     ("1963-02-04T21:30:00Z,le-houga,457nm,-1.3,0.01", "expected 6 fields, got 5"),
     ("1963-02-04T21:30:00Z,Le Houga,V,-1.34,,0.0098", "repeats line 5"),
+    ("1963-02-04T21:35:00Z,le-houga,V,-1_35,,0.0098", "magnitude '-1_35' is not a number"),
+    ("1963-02-04T21:36:00Z,le-houga,V,-26.9,,0.0098", "magnitude -26.9 is not fainter than "
+     "the Sun's at 1 AU (V -26.76)"),
+    ("0001-01-01T00:30:00+01:00,le-houga,V,-1.35,,0.0098", "the whole years of the DE421"),
 ]
 
 
 def bad_file(tmp_path):
-    lines = ["# a comment", "", "utc,observatory,band,magnitude,flux,uncertainty",
+    # \f and U+2028 end no line (str.splitlines would shift the numbers below)
+    lines = ["# a comment\f with a form feed\u2028 and a line separator", "",
+             "utc,observatory,band,magnitude,flux,uncertainty",
              "1963-02-04T21:30:00Z,boyden,V,-1.36,,0.0098",  # line 4
              GOOD.replace("-1.350,", "-1.350,"),  # line 5
              "1963-02-04T21:30:00Z,le-houga,315nm,,,",  # line 6: a gap, not an error
@@ -315,3 +321,22 @@ def test_band_names_match_exactly_before_ignoring_case(tmp_path):
     with pytest.raises(P.PhotometryError, match=r"unknown band 'g' \(one of b, B, V\)"):
         P.read_photometry(write(tmp_path, rows[:1] + [rows[1].replace(",b,", ",g,")]),
                           ["b", "B", "V"], strict=True)
+
+
+def test_the_example_file_holds_the_twins_values():
+    """data_small/photometry-example.csv quotes rows of the simulated twin
+    (mars-1963-65.csv): each of its measurements, magnitude or flux, is the twin's flux
+    at that time, site and band (the flux row to its 4 digits)."""
+    from pathlib import Path
+
+    data = Path(__file__).resolve().parents[1] / "data_small"
+    example = P.read_photometry(data / "photometry-example.csv", MARS_BANDS, strict=True)
+    twin = P.read_photometry(data / "mars-1963-65.csv", MARS_BANDS, strict=True)
+    index = {(u, o, b): k for k, (u, o, b) in enumerate(zip(twin.utc, twin.observatory,
+                                                             twin.band, strict=True))}
+    measured = np.flatnonzero(np.isfinite(example.flux))
+    assert len(measured) == 5
+    for k in measured:
+        j = index[(example.utc[k], example.observatory[k], example.band[k])]
+        assert example.flux[k] == pytest.approx(twin.flux[j], rel=5e-4)
+        assert example.sigma[k] == pytest.approx(twin.sigma[j], rel=5e-3)

@@ -210,3 +210,7 @@ def test_comparison_table_says_when_a_budget_of_nights_holds_unequal_counts():
                                run("random", 950, "nights"), run("uniform", 782, "nights")])
     assert nights.startswith("A budget of nights") and "| random (2 draws) | 875 +- 1.1e+02 |" \
         in nights
+    assert "the planned nights hold more than the others' mean, 1686 against 844" in nights
+    fewer = comparison_table([run("planned", 61, "nights"), run("random", 70, "nights"),
+                              run("random", 78, "nights"), run("uniform", 71, "nights")])
+    assert "the planned nights hold fewer than the others' mean, 61 against 73" in fewer

@@ -342,7 +342,7 @@ def test_realizations_average_independent_noise_draws(tmp_path):
             "grid": {"kind": "latlon", "n_lon": 24, "n_lat": 12},
             "target": {"sample_points": {"lines": 5, "points": 8, "resolution_arcsec": 0.07,
                                          "subsamples": 2}},
-            "scene": {"bands": ["gray"]}, "noise": noise,
+            "scene": {"bands": ["r", "g", "b"]}, "noise": noise,
             "output": {"dir": str(tmp_path / name), "figures": False}})
 
     for name, noise in (("one", {"psnr_db": [40, 80]}),
@@ -359,6 +359,10 @@ def test_realizations_average_independent_noise_draws(tmp_path):
         assert r3["spread"]["psnr_db"]["std"] == pytest.approx(values.std(ddof=1), abs=1e-12)
         assert len(set(np.round(values, 9))) == 3
     assert m3["psnr_db"] == m3["runs"][0]["psnr_db"]
+    # r and SSIM of several bands: the means of the bands' (repeat 0's here)
+    for key in ("pearson_r", "ssim"):
+        assert m1[key] == pytest.approx(np.mean([m1["bands"][b][key] for b in "rgb"]))
+        assert all(m3["bands"][b][key] == m1["bands"][b][key] for b in "rgb")
     assert (m1["headline_run"], m3["headline_run"]) == ("40 dB",
                                                         "40 dB, the mean of 3 realizations")
 

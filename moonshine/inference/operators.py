@@ -726,6 +726,10 @@ class CGGaussianPosterior(GaussianPosterior):
     ``kappa``: largest eigenvalue of ``P^-1 M`` (Ritz value of the final CG; the
     smallest is 1 since ``P <= M``), so ``M^-1 <= P^-1 <= kappa M^-1`` and the exact
     std lies in ``[std / sqrt(kappa), std]``: a certificate of the std approximation.
+    NaN with ``strength: auto``, whose final CG starts from the search's converged
+    solution and stops within a few iterations: a Ritz value that early falls far below
+    the largest eigenvalue (measured: 1 against 1.3e6), and would certify a std 400 times
+    too large.
     """
 
     cg_iterations: list = field(default_factory=list)
@@ -839,7 +843,8 @@ def gaussian_posterior_cg(ne, Q, strength="auto", *, ridge=DEFAULT_RIDGE, std=Tr
         strength_method=("type-II maximum likelihood: evidence fixed point (MacKay), "
                          f"trace probed at distance {probe_distance}" if auto else "fixed"),
         std_method=f"diag of the rank-{U.shape[1]} Nystrom + prior inverse (upper bound)"
-        if std else "", kappa=float(np.nanmax(info.ritz_max)) if info.iterations.any() else 1.0)
+        if std else "", kappa=float(np.nanmax(info.ritz_max)) if X0 is None and info.iterations.any()
+        else float("nan"))
 
 
 # --- sparse prior -----------------------------------------------------------------------
