@@ -477,6 +477,11 @@ def _local_maxima(ev):
     return flat[np.sort(first)]
 
 
+#: Harmonics of the periodogram's period whose best trial pole comes within this of the
+#: best one's log evidence are all searched (:func:`estimate_spin`).
+HARMONIC_TIE_NATS = 1000.0
+
+
 def estimate_spin(t_jd, y, sigma, orbit, template, grid, radius_km, brdf,
                   period_range_h=(4.0, 200.0), obliquity_step_deg=15.0, azimuth_step_deg=45.0,
                   scan_step=0.1, n_starts=3, refine=True, progress=None):
@@ -485,8 +490,10 @@ def estimate_spin(t_jd, y, sigma, orbit, template, grid, radius_km, brdf,
     ``L(P, eps, phi)`` is the profiled log evidence of :class:`SpinLikelihood`.
 
     1. ``f_app``: the peak of the two-term periodogram of the light curve relative to
-       the phase curve (:func:`periodogram`).  The apparent photometric frequency of
-       reflected light lies between the sidereal and the synodic ones (which differ by
+       the phase curve (:func:`periodogram`), or its half or double (each harmonic whose
+       best of ten trial poles is within :data:`HARMONIC_TIE_NATS` of the best gets step
+       2; the one with the highest joint grid wins).  The apparent photometric frequency
+       of reflected light lies between the sidereal and the synodic ones (which differ by
        the orbital frequency ``1/P_orb``), so it fixes the period only to ~``1/P_orb``.
     2. A joint grid over the sidereal frequency (``f_app +- 1.25 / P_orb`` on steps of
        ``scan_step / T``, ``T`` the span of the light curve: a step moves the spin phase
@@ -530,40 +537,48 @@ def estimate_spin(t_jd, y, sigma, orbit, template, grid, radius_km, brdf,
         bar(1)
         return val
 
+    obliquities = np.arange(0.0, 180.0 + 1e-9, obliquity_step_deg)
+    azimuths = np.arange(0.0, 360.0 - 1e-9, azimuth_step_deg)
+    step = scan_step / span
+    n_half = int(np.ceil(1.25 / orbit.period_days / step))
+    margin = 0.25 / orbit.period_days
+
+    def joint_grid(f_app):
+        f_scan = f_app + step * np.arange(-n_half, n_half + 1)
+        f_scan = f_scan[f_scan > 0]
+        ev = np.full((len(f_scan), len(obliquities), len(azimuths)), -np.inf)
+        for i, f in enumerate(f_scan):
+            for a, eps in enumerate(obliquities):
+                # The synodic frequency is the sidereal one -1/P_orb (prograde) or +1/P_orb
+                # (retrograde), and the apparent one lies between them.
+                if (eps < 90.0 and f < f_app - margin) or (eps > 90.0 and f > f_app + margin):
+                    continue
+                for b, phi in enumerate(azimuths):
+                    if eps in (0.0, 180.0) and b > 0:  # a pole on the orbit normal: no azimuth
+                        ev[i, a, b] = ev[i, a, 0]
+                    else:
+                        ev[i, a, b] = score(f, eps, phi, like=coarse)
+        return f_scan, ev
+
     # A two-term periodogram also peaks at half the rotation frequency (whose harmonic is
-    # the rotation), and at twice it for a planet with a strong second harmonic: the
-    # evidence at a few pole directions decides between f/2, f and 2f.
+    # the rotation), and at twice it for a planet with a strong second harmonic.  The
+    # evidence at a few poles rules out a harmonic only by far: between f/2 and f it
+    # differed by 30-90 nats where the true spin is 5,000 above both, so every harmonic
+    # within HARMONIC_TIE_NATS of the best gets the joint grid.
     probe = ((0.0, 0.0), (180.0, 0.0)) + tuple((eps, phi) for eps in (45.0, 135.0)
                                                for phi in (0.0, 90.0, 180.0, 270.0))
     candidates = [f for f in (f_peak / 2, f_peak, 2 * f_peak) if freq[0] <= f <= freq[-1]]
     harmonic_ev = [max(score(f, eps, phi) for eps, phi in probe) for f in candidates]
-    f_app = candidates[int(np.argmax(harmonic_ev))]
+    grids = {f: joint_grid(f) for f, v in zip(candidates, harmonic_ev, strict=True)
+             if v >= max(harmonic_ev) - HARMONIC_TIE_NATS}
+    f_app = max(grids, key=lambda f: np.max(grids[f][1]))
+    f_scan, ev = grids[f_app]
     edge = 2.0 * (freq[1] - freq[0]) if len(freq) > 1 else 0.0  # two grid steps
     if f_app - freq[0] < edge or freq[-1] - f_app < edge:
         warnings.warn(f"the light curve's period {24.0 / f_app:.4g} h is at the edge of the "
                       f"periods searched ({24.0 / freq[-1]:.3g}-{24.0 / freq[0]:.4g} h): the "
                       "spin may lie outside them (target.spin.search.period_range_h)",
                       stacklevel=2)
-
-    obliquities = np.arange(0.0, 180.0 + 1e-9, obliquity_step_deg)
-    azimuths = np.arange(0.0, 360.0 - 1e-9, azimuth_step_deg)
-    step = scan_step / span
-    n_half = int(np.ceil(1.25 / orbit.period_days / step))
-    f_scan = f_app + step * np.arange(-n_half, n_half + 1)
-    f_scan = f_scan[f_scan > 0]
-    ev = np.full((len(f_scan), len(obliquities), len(azimuths)), -np.inf)
-    margin = 0.25 / orbit.period_days
-    for i, f in enumerate(f_scan):
-        for a, eps in enumerate(obliquities):
-            # The synodic frequency is the sidereal one -1/P_orb (prograde) or +1/P_orb
-            # (retrograde), and the apparent one lies between them.
-            if (eps < 90.0 and f < f_app - margin) or (eps > 90.0 and f > f_app + margin):
-                continue
-            for b, phi in enumerate(azimuths):
-                if eps in (0.0, 180.0) and b > 0:  # a pole on the orbit normal has no azimuth
-                    ev[i, a, b] = ev[i, a, 0]
-                else:
-                    ev[i, a, b] = score(f, eps, phi, like=coarse)
     peaks = [np.unravel_index(k, ev.shape) for k in _local_maxima(ev)[:n_starts]]
     # The poles at the best peak's frequency on the search map itself: its peaks may lie
     # a coarse cell away from the half-resolution map's.

@@ -9,15 +9,15 @@ A CSV file (UTF-8), one measurement per line::
     1963-02-04T21:30:00Z,le-houga,V,-1.352,0.0098
     1963-02-04T21:30:00Z,le-houga,730nm,,
 
-The second row is a gap: that band was not measured.  Columns are named by the header line (the first line that is not a comment), in any
-order: ``utc`` (ISO 8601 with a time of day, UTC unless it states an offset; inside
-the DE421 span), ``observatory`` (a site of :data:`moonshine.ephemeris.SITES` --
-``boyden``, ``le-houga``, ``boston``, ``mauna-loa`` --, ``geocenter``, or a site the
-experiment names in ``observations.sites``; case, spaces and underscores are forgiven:
-``Le Houga`` is ``le-houga``), ``band`` (for Mars one of
-:data:`moonshine.datasets.MARS_BANDS`, e.g. ``V``, ``B``, ``U``, ``730nm``),
-``uncertainty``, and ``magnitude`` or ``flux`` (or both columns, one filled per row).
-Other columns are ignored (and listed in the report).
+The second row is a gap: that band was not measured.  Columns are named by the header
+line (the first line that is not a comment), in any order: ``utc`` (ISO 8601 with a time
+of day, UTC unless it states an offset; inside the DE421 span), ``observatory`` (a site
+of :data:`moonshine.ephemeris.SITES` -- ``boyden``, ``le-houga``, ``boston``,
+``mauna-loa`` --, ``geocenter``, or a site the experiment names in
+``observations.sites``; case, spaces and underscores are forgiven: ``Le Houga`` is
+``le-houga``), ``band`` (for Mars one of :data:`moonshine.datasets.MARS_BANDS`, e.g.
+``V``, ``B``, ``U``, ``730nm``), ``uncertainty``, and ``magnitude`` or ``flux`` (or both
+columns, one filled per row). Other columns are ignored (and listed in the report).
 
 * ``magnitude``: the apparent magnitude in the band; its ``uncertainty`` is in
   magnitudes.  It becomes a relative flux ``F / F_sun = 10**(-0.4 (m - m_sun))`` with

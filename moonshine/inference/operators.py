@@ -843,7 +843,8 @@ def gaussian_posterior_cg(ne, Q, strength="auto", *, ridge=DEFAULT_RIDGE, std=Tr
         strength_method=("type-II maximum likelihood: evidence fixed point (MacKay), "
                          f"trace probed at distance {probe_distance}" if auto else "fixed"),
         std_method=f"diag of the rank-{U.shape[1]} Nystrom + prior inverse (upper bound)"
-        if std else "", kappa=float(np.nanmax(info.ritz_max)) if X0 is None and info.iterations.any()
+        if std else "",
+        kappa=float(np.nanmax(info.ritz_max)) if X0 is None and info.iterations.any()
         else float("nan"))
 
 
