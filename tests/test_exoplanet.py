@@ -225,7 +225,7 @@ def test_blind_spin_of_an_earth_twin():
 def test_blind_spin_stds_are_calibrated_on_maps_drawn_from_the_prior():
     """Simulation-based calibration: maps drawn from the Gaussian smoothness prior itself,
     on the search grid (no model error), a year every 3 h at 60 dB.  Each error is within
-    3 Laplace stds (measured |z| <= 1.5 over four draws, rms 1.1, 1.0 and 0.6 for period,
+    3 Laplace stds (measured |z| <= 1.54 over four draws, rms 1.1, 1.0 and 0.5 for period,
     obliquity and azimuth), so the std describes the noise; the Earth's map, which the
     prior does not describe, keeps its obliquity bias (+0.7, +0.9 deg, z 1.9, 2.2)."""
     from moonshine.inference.priors import gaussian_precision
