@@ -543,22 +543,27 @@ def estimate_spin(t_jd, y, sigma, orbit, template, grid, radius_km, brdf,
     n_half = int(np.ceil(1.25 / orbit.period_days / step))
     margin = 0.25 / orbit.period_days
 
+    def pole_grid(f, like, rows=slice(None)):
+        """Log evidence (obliquity, azimuth) at frequency ``f``, -inf off ``rows``."""
+        ev = np.full((len(obliquities), len(azimuths)), -np.inf)
+        for a in np.arange(len(obliquities))[rows]:
+            for b, phi in enumerate(azimuths):
+                if obliquities[a] in (0.0, 180.0) and b > 0:  # a pole on the orbit normal
+                    ev[a, b] = ev[a, 0]                        # has no azimuth
+                else:
+                    ev[a, b] = score(f, obliquities[a], phi, like=like)
+        return ev
+
     def joint_grid(f_app):
         f_scan = f_app + step * np.arange(-n_half, n_half + 1)
         f_scan = f_scan[f_scan > 0]
-        ev = np.full((len(f_scan), len(obliquities), len(azimuths)), -np.inf)
-        for i, f in enumerate(f_scan):
-            for a, eps in enumerate(obliquities):
-                # The synodic frequency is the sidereal one -1/P_orb (prograde) or +1/P_orb
-                # (retrograde), and the apparent one lies between them.
-                if (eps < 90.0 and f < f_app - margin) or (eps > 90.0 and f > f_app + margin):
-                    continue
-                for b, phi in enumerate(azimuths):
-                    if eps in (0.0, 180.0) and b > 0:  # a pole on the orbit normal: no azimuth
-                        ev[i, a, b] = ev[i, a, 0]
-                    else:
-                        ev[i, a, b] = score(f, eps, phi, like=coarse)
-        return f_scan, ev
+        # The synodic frequency is the sidereal one -1/P_orb (prograde) or +1/P_orb
+        # (retrograde), and the apparent one lies between them.
+        def rows(f):
+            return ~(((obliquities < 90.0) & (f < f_app - margin))
+                     | ((obliquities > 90.0) & (f > f_app + margin)))
+
+        return f_scan, np.stack([pole_grid(f, coarse, rows(f)) for f in f_scan])
 
     # A two-term periodogram also peaks at half the rotation frequency (whose harmonic is
     # the rotation), and at twice it for a planet with a strong second harmonic.  The
@@ -583,10 +588,7 @@ def estimate_spin(t_jd, y, sigma, orbit, template, grid, radius_km, brdf,
     # The poles at the best peak's frequency on the search map itself: its peaks may lie
     # a coarse cell away from the half-resolution map's.
     f_best = f_scan[peaks[0][0]]
-    ev1 = np.full(ev.shape[1:], -np.inf)
-    for a, eps in enumerate(obliquities):
-        for b, phi in enumerate(azimuths):
-            ev1[a, b] = ev1[a, 0] if eps in (0.0, 180.0) and b > 0 else score(f_best, eps, phi)
+    ev1 = pole_grid(f_best, like)
     cells = [np.unravel_index(k, ev1.shape) for k in _local_maxima(ev1[None])[:n_starts]]
     starts = [(f_scan[i], obliquities[a], azimuths[b]) for i, a, b in peaks]
     starts += [(f_best, obliquities[a], azimuths[b]) for a, b in cells
