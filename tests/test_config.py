@@ -404,6 +404,9 @@ def test_mars_defaults_to_minnaert_and_its_band_truth_warns_under_another_brdf()
                 "scene": {"body": "mars", **kw}})
         return exp.scene, [str(w.message) for w in caught]
 
+    from moonshine.brdf import MINNAERT_K_MARS
+
+    assert config.MARS_BRDF["params"]["k"] == MINNAERT_K_MARS
     s, said = scene(bands=["V"])
     assert (s.brdf.model, s.brdf.params) == ("minnaert", {"k": 0.72}) and not said
     _, said = scene(bands=["V"], brdf={"model": "lambert"})
