@@ -283,9 +283,14 @@ class SpinFit:
     n_evaluations: int
     harmonics: tuple = ()
     history: list = field(default_factory=list)
-    #: Laplace standard deviations (:func:`laplace_std`): period (h), obliquity and
-    #: azimuth (deg); None where the evidence has no maximum's curvature.
+    #: Standard deviations of the fit: period (h), obliquity and azimuth (deg), the root
+    #: mean square error under the Laplace peaks of ``modes`` (:func:`mode_mixture`;
+    #: with one peak, its :func:`laplace_std`); None where the evidence has no maximum's
+    #: curvature.
     std: dict = field(default_factory=dict)
+    #: The evidence's peaks described by ``std``, the fit's first: period, obliquity,
+    #: azimuth, log evidence and share of their mass (``weight``).
+    modes: list = field(default_factory=list)
 
     def spin(self, template):
         """A :class:`Spin` with the fitted values and ``template``'s gauge (epoch, W0)."""
@@ -297,13 +302,15 @@ class SpinFit:
                 "azimuth_deg": self.azimuth_deg, "log_evidence": self.log_evidence,
                 "strength": self.strength, "apparent_period_h": self.apparent_period_h,
                 "n_evaluations": self.n_evaluations,
-                **{f"{k}_std": v for k, v in self.std.items()}}
+                **{f"{k}_std": v for k, v in self.std.items()}, "modes": self.modes}
 
 
-def laplace_std(log_density, x0, steps, target_drop=1.0, n_adapt=4, n_newton=2):
+def laplace_std(log_density, x0, steps, target_drop=1.0, n_adapt=4, n_newton=2, full=False):
     """Laplace approximation of ``exp(log_density)`` near ``x0``: ``(x, std)``, the
     maximum polished by Newton steps and ``sqrt(diag((-H)^-1))`` there (Bishop 2006,
-    Sec. 4.4), ``H`` the Hessian by central differences.
+    Sec. 4.4), ``H`` the Hessian by central differences; with ``full``, also the log
+    density at ``x`` and ``log det (-H)^-1`` (NaN without a maximum), for the peak's mass
+    ``exp(log_density(x)) (2 pi)^(n/2) det((-H)^-1)^(1/2)`` (Bishop 2006, Eq. 4.135).
 
     Each coordinate's step starts at ``steps`` and is rescaled, ``h sqrt(target_drop /
     drop)``, until one step lowers the density by 0.5-2 times ``target_drop``: the
@@ -337,8 +344,9 @@ def laplace_std(log_density, x0, steps, target_drop=1.0, n_adapt=4, n_newton=2):
         try:
             L = np.linalg.cholesky(-H)
         except np.linalg.LinAlgError:
-            return x, np.full(n, np.nan)
+            return (x, np.full(n, np.nan)) + ((f0, np.nan) if full else ())
         std = np.sqrt(np.sum(np.linalg.inv(L) ** 2, axis=0))
+        logdet = -2.0 * float(np.sum(np.log(np.diag(L))))
         if newton == n_newton:
             break
         step = np.linalg.solve(-H, g)
@@ -349,7 +357,28 @@ def laplace_std(log_density, x0, steps, target_drop=1.0, n_adapt=4, n_newton=2):
         if not f_new > f0:
             break
         x, f0 = x_new, f_new
-    return x, std
+    return (x, std) + ((f0, logdet) if full else ())
+
+
+def mode_mixture(x_best, modes, wrap=()):
+    """Root-mean-square error of reporting ``x_best`` under a mixture of Laplace peaks.
+
+    ``modes``: ``(x, std, log_density, log_det_cov)`` per peak (:func:`laplace_std` with
+    ``full``), ``x_best`` among them.  Each peak's posterior mass is its Laplace evidence,
+    ``w_k ~ exp(log_density_k + log_det_cov_k / 2)`` (Bishop 2006, Eq. 4.135), and the
+    mixture's mean square error about ``x_best`` is ``sum_k w_k (std_k^2 + (x_k -
+    x_best)^2)`` per coordinate: the Laplace std itself for a single peak.  Coordinates in
+    ``wrap`` are angles in degrees, differenced modulo 360.  Returns ``(rms, weights)``.
+    """
+    x_best = np.asarray(x_best, float)
+    log_w = np.array([f + 0.5 * ld for _, _, f, ld in modes])
+    w = np.exp(log_w - log_w.max())
+    w /= w.sum()
+    d = np.array([np.asarray(x, float) - x_best for x, _, _, _ in modes])
+    for j in wrap:
+        d[:, j] = (d[:, j] + 180.0) % 360.0 - 180.0
+    sd = np.array([s for _, s, _, _ in modes])
+    return np.sqrt(w @ (sd**2 + d**2)), w
 
 
 class SpinLikelihood:
@@ -477,6 +506,19 @@ def _local_maxima(ev):
     return flat[np.sort(first)]
 
 
+#: Peaks of the spin's evidence within this of the best one's are described by the
+#: stds (:func:`mode_mixture`); a peak 20 nats down holds 2e-9 of the best one's mass.
+MODE_NATS = 20.0
+
+
+def _same_peak(x, mode):
+    """Whether the point ``x`` (frequency, obliquity, azimuth) lies within 3 of a Laplace
+    peak's stds of its maximum in each coordinate (azimuth modulo 360 deg)."""
+    d = np.abs(np.asarray(x) - mode[0])
+    d[2] = 180.0 - abs(d[2] % 360.0 - 180.0)
+    return bool(np.all(d <= 3.0 * mode[1]))
+
+
 #: Harmonics of the periodogram's period whose best trial pole comes within this of the
 #: best one's log evidence are all searched (:func:`estimate_spin`).
 HARMONIC_TIE_NATS = 1000.0
@@ -596,6 +638,7 @@ def estimate_spin(t_jd, y, sigma, orbit, template, grid, radius_km, brdf,
     a, b = cells[0]
     best, best_val = np.array([f_best, obliquities[a], azimuths[b]]), float(ev1[a, b])
     scale0 = np.array([step, obliquity_step_deg / 2, azimuth_step_deg / 2])
+    ends = [(best, best_val)]  # where each refinement stopped
     for start in starts if refine else ():
         start, val = np.array(start), -np.inf
         # The peak is narrow (a degree at 60 dB) and a simplex collapses short of it:
@@ -615,20 +658,37 @@ def estimate_spin(t_jd, y, sigma, orbit, template, grid, radius_km, brdf,
             if -res.fun <= val + 0.5:
                 break
             start, val = np.array(point(res.x)), float(-res.fun)
+        ends.append((start, val))
         if val > best_val:
             best, best_val = start, val
     f, eps, phi = best
-    # Local uncertainty: the profiled evidence as a likelihood of the spin (flat prior).
+
+    # The uncertainty: the profiled evidence as a likelihood of the spin (flat prior).
     # An obliquity past a pole is the pole at the opposite azimuth, so the steps may cross
     # it; at the pole itself the azimuth means nothing and only the period is described.
-    def log_ev(p):
+    def pole(p):
         eps = abs(p[1]) if p[1] <= 180.0 else 360.0 - p[1]
-        return like(24.0 / p[0], eps, p[2] + (180.0 if eps != p[1] else 0.0))[0]
+        return np.array([p[0], eps, (p[2] + (180.0 if eps != p[1] else 0.0)) % 360.0])
 
-    x, sd = laplace_std(log_ev, best, (0.002 / span, 0.5, 1.0))
+    def log_ev(p):
+        return like(24.0 / p[0], *pole(p)[1:])[0]
+
+    steps = (0.002 / span, 0.5, 1.0)
+    x, sd, log_f, log_det = laplace_std(log_ev, best, steps, full=True)
+    modes = []
     if np.all(np.isfinite(sd)):
-        f, eps, phi = x[0], abs(x[1]) if x[1] <= 180.0 else 360.0 - x[1], x[2]
-        phi += 180.0 if eps != x[1] else 0.0
+        modes = [(pole(x), sd, log_f, log_det)]
+        f, eps, phi = modes[0][0]
+        # Other peaks the refinements ended on, each with its own Laplace peak: a light
+        # curve that hardly fixes the pole (weeks of data, a coarse search map) has many
+        # within a few nats, and the one peak's curvature would claim a precision the data
+        # do not have (20 days every 4 h: obliquity 7.2 +- 0.03 deg, the truth 23.44).
+        for p, v in sorted(ends, key=lambda e: -e[1]):
+            if v >= log_f - MODE_NATS and not any(_same_peak(pole(p), m) for m in modes):
+                xk, sdk, fk, ldk = laplace_std(log_ev, p, steps, full=True)
+                if np.all(np.isfinite(sdk)) and not any(_same_peak(pole(xk), m) for m in modes):
+                    modes.append((pole(xk), sdk, fk, ldk))
+        sd, weights = mode_mixture(modes[0][0], modes, wrap=(2,))
     else:
         x1, sd1 = laplace_std(lambda p: log_ev([p[0], eps, phi]), [f], (0.002 / span,))
         f, sd = x1[0], np.array([sd1[0], np.nan, np.nan])
@@ -636,6 +696,14 @@ def estimate_spin(t_jd, y, sigma, orbit, template, grid, radius_km, brdf,
     std = {"period_h": float(24.0 * sd[0] / f**2), "obliquity_deg": float(sd[1]),
            "azimuth_deg": float(sd[2])}
     std = {k: (v if np.isfinite(v) else None) for k, v in std.items()}
+    peaks_found = [{"period_h": float(24.0 / m[0][0]), "obliquity_deg": float(m[0][1]),
+                    "azimuth_deg": float(m[0][2]), "log_evidence": float(m[2]),
+                    "weight": float(w)} for m, w in zip(modes, weights, strict=True)] \
+        if modes else []
+    if len(modes) > 1 and weights[0] < 0.95:
+        warnings.warn(f"the spin's evidence has {len(modes)} peaks within {MODE_NATS:g} nats "
+                      f"of the best, which holds {100 * weights[0]:.0f}% of their mass: the "
+                      "stds span them (spin_fit.modes)", stacklevel=2)
     return SpinFit(period_h=float(24.0 / f), obliquity_deg=float(eps),
                    azimuth_deg=float(phi % 360.0), log_evidence=best_val, strength=strength,
                    apparent_period_h=24.0 / f_app, periodogram=(freq, power),
@@ -645,4 +713,4 @@ def estimate_spin(t_jd, y, sigma, orbit, template, grid, radius_km, brdf,
                                  for _, a, b in peaks]),
                    angle_scan=(obliquities, azimuths, ev1),
                    n_evaluations=like.n_evaluations + coarse.n_evaluations,
-                   history=history, std=std)
+                   history=history, std=std, modes=peaks_found)

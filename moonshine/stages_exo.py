@@ -213,7 +213,7 @@ def _fit_inputs(exp, tr):
 
 
 @_exoplanet_stage("reconstruct", sections=("reconstruction", "grid", "target", "scene.brdf"),
-                  blind_version="4")
+                  blind_version="5")
 def exo_reconstruct_stage(ctx, out):
     exp = ctx.exp
     base = STAGES[(KIND, "reconstruct")].base
@@ -424,7 +424,9 @@ def _spin_figure(path, rc, fit, truth):
                      label=f"obliquity {eps:.0f}, azimuth {phi:.0f}")
     axes[1].axvline(truth["period_h"], color="k", ls=":", lw=1)
     axes[1].axvline(fit["period_h"], color="tab:red", lw=1)
-    axes[1].set_ylim(max(float(np.min(scans - scans.max())), -5e4), 100)
+    # Scale to the cells searched: a pole's frequencies outside its sense's are -inf.
+    low = max(float(np.min((scans - scans.max())[np.isfinite(scans)])), -5e4)
+    axes[1].set_ylim(1.05 * low - 1.0, 0.05 * -low + 1.0)
     axes[1].set_xlabel("sidereal period (h)", fontsize=8)
     axes[1].set_ylabel("log evidence - max", fontsize=8)
     pm = f" +- {fit['period_h_std']:.1g}" if fit.get("period_h_std") else ""
@@ -437,14 +439,25 @@ def _spin_figure(path, rc, fit, truth):
     im = axes[2].imshow(np.maximum(ev - ev.max(), -2e4), origin="lower", aspect="auto",
                         extent=(az[0] - h_az, az[-1] + h_az, obl[0] - h_obl, obl[-1] + h_obl),
                         cmap="viridis")
-    axes[2].plot(truth["azimuth_deg"], truth["obliquity_deg"], "w+", ms=10, mew=2, label="true")
     axes[2].plot(fit["azimuth_deg"], fit["obliquity_deg"], "rx", ms=8, mew=2, label="fit")
+    axes[2].plot(truth["azimuth_deg"], truth["obliquity_deg"], "o", mfc="none", mec="w", ms=13,
+                 mew=1.5, label="true")  # a ring: the fit's cross stays visible inside it
+    others = fit.get("modes", [])[1:]
+    if others:  # the other peaks the stds describe, with their share of the mass
+        axes[2].plot([m["azimuth_deg"] for m in others], [m["obliquity_deg"] for m in others],
+                     "o", mfc="none", mec="tab:red", ms=8, label="other peaks (mass)")
+        for m in others:
+            axes[2].annotate(f"{m['weight']:.0%}", (m["azimuth_deg"], m["obliquity_deg"]),
+                             xytext=(5, 5), textcoords="offset points", fontsize=7,
+                             color="tab:red")
     axes[2].set_xlabel("azimuth of the pole (deg)", fontsize=8)
     axes[2].set_ylabel("obliquity (deg)", fontsize=8)
-    axes[2].set_title(f"log evidence at the best period: obliquity {fit['obliquity_deg']:.1f} "
-                      f"(true {truth['obliquity_deg']:g})", fontsize=9)
+    pm = f" +- {fit['obliquity_deg_std']:.2g}" if fit.get("obliquity_deg_std") else ""
+    axes[2].set_title(f"log evidence at the best period: obliquity {fit['obliquity_deg']:.1f}"
+                      f"{pm} (true {truth['obliquity_deg']:g})", fontsize=9)
     axes[2].legend(fontsize=7)
-    fig.colorbar(im, ax=axes[2], fraction=0.046, pad=0.02)
+    fig.colorbar(im, ax=axes[2], fraction=0.046, pad=0.02).set_label("log evidence - max",
+                                                                      fontsize=8)
     plots._save(fig, path)
 
 

@@ -188,6 +188,33 @@ def test_laplace_std_of_a_gaussian_is_its_covariance():
     assert np.all(np.isnan(X.laplace_std(saddle, [0.0, 0.0], (0.1, 0.1))[1]))
 
 
+def test_mode_mixture_of_two_gaussian_peaks():
+    """Two well-separated 2-D Gaussian peaks of masses 0.7 and 0.3: the Laplace peaks'
+    weights are the masses, and the mean square error of reporting the first peak's
+    maximum is the mixture's, sum_k w_k (s_k^2 + (m_k - m_1)^2), in closed form; the
+    second coordinate an angle that wraps (350 and 10 deg are 20 apart)."""
+    m = np.array([[0.0, 350.0], [6.0, 10.0]])
+    s = np.array([[0.5, 2.0], [1.0, 3.0]])
+    w = np.array([0.7, 0.3])
+
+    def log_p(x):
+        d = x - m
+        d[:, 1] = (d[:, 1] + 180.0) % 360.0 - 180.0
+        comp = -0.5 * np.sum((d / s) ** 2, axis=1) - np.log(2 * np.pi * s.prod(axis=1))
+        return np.logaddexp.reduce(np.log(w) + comp)
+
+    peaks = [X.laplace_std(log_p, m[k] + [0.05, -0.3], (0.1, 0.5), full=True) for k in (0, 1)]
+    for k in (0, 1):
+        assert peaks[k][0] == pytest.approx(m[k], abs=1e-3)
+        assert peaks[k][1] == pytest.approx(s[k], rel=1e-3)
+    rms, weights = X.mode_mixture(peaks[0][0], peaks, wrap=(1,))
+    assert weights == pytest.approx(w, rel=1e-3)
+    expected = np.sqrt(w[0] * s[0] ** 2 + w[1] * (s[1] ** 2 + np.array([6.0, 20.0]) ** 2))
+    assert rms == pytest.approx(expected, rel=1e-3)
+    single, only = X.mode_mixture(peaks[0][0], peaks[:1])  # one peak: its own stds
+    assert np.array_equal(single, peaks[0][1]) and only == pytest.approx([1.0])
+
+
 def test_blind_spin_of_an_earth_twin():
     """Earth twin (Blue Marble on 48x24, the Earth's orbit seen at 60 deg, sidereal period
     23.9345 h, obliquity 23.44 deg), one orbit every 4 h at 60 dB: the periodogram and the
@@ -354,9 +381,14 @@ def test_exoplanet_pipeline_blind_spin(tmp_path):
     folder = tmp_path / "results" / "exo-blind"
     m = json.loads((folder / "metrics.json").read_text())
     assert abs(m["spin_fit"]["period_error_percent"]) < 1.0
-    fit = m["spin_fit"]  # the errors also in units of the fit's Laplace std
+    fit = m["spin_fit"]  # the errors also in units of the fit's std
     for key in ("period_h", "obliquity_deg", "azimuth_deg"):
         assert fit[f"{key}_std"] > 0 and np.isfinite(fit[f"{key.split('_')[0]}_z"])
+    # 20 days hardly fix the pole: several peaks within a few nats, and the stds span
+    # them (the best peak's own curvature gives hundredths of a degree, at 6.9 against 23.44).
+    assert len(fit["modes"]) > 1 and sum(p["weight"] for p in fit["modes"]) == \
+        pytest.approx(1.0)
+    assert abs(fit["obliquity_z"]) < 3 and fit["obliquity_deg_std"] > 10
     for fig in ("spin_fit.png", "light_curve_fit.png", "orbit.png", "resolution.png"):
         assert (folder / "figures" / fig).stat().st_size > 10_000
     assert not (folder / "figures" / "light_curve.png").exists()  # it predicts at the true spin
