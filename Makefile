@@ -20,13 +20,14 @@ test: $(STAMP)
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -q -m ""
 
+# One BLAS thread: OpenBLAS's spinning threads slow a loaded 2-core machine several-fold.
 earth-year: $(STAMP)
-	$(BIN)/moonshine run configs/earth-year.yaml
+	OPENBLAS_NUM_THREADS=1 $(BIN)/moonshine run configs/earth-year.yaml
 
 FIG5 := earth-night earth-week earth-month earth-year
 
 figures: $(STAMP)
-	for c in $(FIG5) earth-year-rgb; do $(BIN)/moonshine run configs/$$c.yaml --quiet || exit 1; done
+	for c in $(FIG5) earth-year-rgb; do OPENBLAS_NUM_THREADS=1 $(BIN)/moonshine run configs/$$c.yaml --quiet || exit 1; done
 	$(BIN)/moonshine table $(addprefix results/,$(FIG5) earth-year-rgb) | tee results/fig5-table.md
 
 bench: $(STAMP)

@@ -4,6 +4,7 @@ Every field is validated on load; a bad value becomes a :class:`ConfigError`
 whose one-line message names the file, the field, the value and what is allowed.
 """
 
+import decimal
 import difflib
 import math
 import numbers
@@ -190,6 +191,17 @@ def parse_duration(value):
     return seconds
 
 
+def canonical_duration(seconds):
+    """One spelling per duration (the cache keys hash it): the largest of day, h, min and
+    s that divides it, ``180.0`` -> ``3min``, ``86400.0`` -> ``1day``; inverse of
+    :func:`parse_duration`."""
+    for unit in ("day", "h", "min"):
+        n = seconds / _UNITS_S[unit]
+        if n == round(n):
+            return f"{int(round(n))}{unit}"
+    return f"{decimal.Decimal(repr(seconds)).normalize():f}s"  # no exponent: 1e-07 -> 0.0000001
+
+
 def parse_utc(value):
     """An aware UTC datetime from an ISO 8601 string or a YAML timestamp."""
     if isinstance(value, datetime):
@@ -202,7 +214,9 @@ def parse_utc(value):
             text = text[:-1] + "+00:00" if text[-1:] in ("Z", "z") else text
             dt = datetime.fromisoformat(text)
         except ValueError as e:  # say why a well-formed one is no time (month 13, hour 25)
-            why = "" if str(e).startswith("Invalid isoformat") else f" ({e})"
+            why = ("" if str(e).startswith("Invalid isoformat") else
+                   " (its UTC offset must lie between -23:59 and +23:59)"
+                   if str(e).startswith("offset must be a timedelta") else f" ({e})")
             raise ValueError(f"must be an ISO 8601 UTC time like 2010-01-01T00:00:00Z{why}")\
                 from None
     else:
@@ -294,8 +308,7 @@ class TimeSpec(Strict):
     def _step(cls, v):
         if v is None:
             return None
-        parse_duration(v)
-        return str(v)
+        return canonical_duration(parse_duration(v))
 
     @model_validator(mode="after")
     def _one_kind(self):

@@ -537,13 +537,14 @@ def _figures(folder, grid, x_true, maps, runs, design, utc, unit, res):
     n_pix = grid.n_pix
     a1.semilogy(k, np.sqrt(design.trace / n_pix), "-", color="tab:red",
                 label="greedy: sqrt(trace / n_pix)")
-    for name, marker in (("random", "o"), ("uniform", "s")):
+    # Hollow markers, side by side: the random draws and the uniform design often agree.
+    for name, marker, dx in (("random", "o", -0.01), ("uniform", "s", 0.01)):
         pts = [r for r in runs if r["variant"] == name]
-        a1.semilogy([len(design.chosen)] * len(pts),
+        a1.semilogy([len(design.chosen) * (1 + dx)] * len(pts),
                     [np.sqrt(r["trace_posterior_cov"] / n_pix) for r in pts], marker,
-                    ms=5, ls="none", label=name)
+                    ms=6, mfc="none", mew=1.5, ls="none", label=name)
     a1.set_xlabel(f"number of {unit} chosen", fontsize=8)
-    a1.set_ylabel("RMS posterior std (albedo)", fontsize=8)
+    a1.set_ylabel("RMS posterior std, sqrt(trace / n_pix) (albedo)", fontsize=8)
     a1.set_title(f"posterior uncertainty: greedy ({design.criterion}-optimal) vs random "
                  "and uniform", fontsize=9)
     a1.legend(fontsize=7)

@@ -730,17 +730,20 @@ def sunlit_and_seen_from_moon(grid, sun_km, moon_km, earth_rot):
     return np.clip(cos_sun, 0, None) * np.clip(cos_moon, 0, None)
 
 
-def _fig4_regions(eph, grid):
+def _fig4_regions(eph, grid, observed):
     """Fig. 4 at the paper's instants when the run covers them, else at three spread
-    instants: ``(rows, labels, title)``."""
+    instants among those it observed (ephemeris indices ``observed``): ``(rows, labels,
+    title)``."""
     stamps = np.array([s.decode() for s in eph["utc"][:]])
     when = np.array([s[:-1] for s in stamps], dtype="datetime64[s]")  # drop the "Z"
     picks = [int(np.argmin(np.abs(when - np.datetime64(u[:-1])))) for u in FIG4_UTC
              if stamps[0] <= u <= stamps[-1]]
     title = "the paper's three instants (Fig. 4)"
     if len(picks) < 3:
-        picks = [int(q * (len(stamps) - 1)) for q in (1 / 6, 1 / 2, 5 / 6)]
-        title = "three instants of this run (it does not cover the paper's Fig. 4 instants)"
+        observed = np.unique(observed)
+        picks = [int(observed[int(q * (len(observed) - 1))]) for q in (1 / 6, 1 / 2, 5 / 6)]
+        title = ("three observed instants of this run (it does not cover the paper's Fig. 4 "
+                 "instants)")
     rows = [sunlit_and_seen_from_moon(grid, eph["sun_km"][i], eph["moon_km"][i],
                                       eph["earth_rot"][i]) for i in picks]
     return rows, [stamps[i] for i in picks], title
@@ -785,7 +788,7 @@ def write_figures(fig_dir, exp, grid, tr, eph, ob, x_true, x_hat, x_std, met, sc
                                  unit=tr.attrs.get("unit", "").split(" per")[0], title=note,
                                  sigma_name="white-noise sigma (clouds not included)"
                                  if cloudy else "sigma")
-        rows, labels, title = _fig4_regions(eph, grid)
+        rows, labels, title = _fig4_regions(eph, grid, ti)
         plots.visibility_figure(fig_dir / "visible_regions.png", grid, x_true[0], rows, labels,
                                 title)
 
@@ -897,7 +900,7 @@ def write_fits(path, grid, x, band_names, what, body, twin=False):
     return path
 
 
-@stage("report", "17", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
+@stage("report", "18", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
                                  "reconstruct"), sections=("output",))
 def report_stage(ctx, out):
     import time

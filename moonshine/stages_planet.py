@@ -669,7 +669,7 @@ def _tables(folder, runs):
     (folder / "runs.md").write_text("\n".join(md) + "\n")
 
 
-@stage("report", "16", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
+@stage("report", "17", upstream=("ephemeris", "observability", "transfer", "scene", "observe",
                                  "reconstruct"), sections=("output",), kinds=KIND)
 def planet_report_stage(ctx, out):
     import time
@@ -912,6 +912,9 @@ def _figures(folder, exp, grid, eph, tr, ob, x_true, x_hat_r, x_std_r, runs, res
     axes[2].set_title(f"{single[0]['light_fraction_lat_30'] * 100:.0f}% from |lat| <= 30; "
                       f"southernmost seen {single[0]['southernmost_latitude_seen_deg']:.0f} deg",
                       fontsize=9)
+    k = results[0].get("realizations", 1)
+    fig.suptitle(f"{exp.name}, {labels[0]}" + (f": draw 0 of {k}" if k > 1 else ""),
+                 fontsize=10)
     plots._save(fig, folder / "contribution.png")
     # Sub-observer points of the first run's observations over the truth.
     fig, ax = plt.subplots(figsize=(7.5, 3.6), constrained_layout=True)

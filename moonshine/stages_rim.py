@@ -185,13 +185,21 @@ def _combine_realizations(ctx, metrics):
     for key in ("psnr_db", "pearson_r", "ssim", "regions", "hemispheres", "all_pixels",
                 "strength"):
         metrics[key] = combined[0][key]
+    if "bands" in metrics:  # the headline's, so that its r is their mean again
+        from .metrics import coverage_mask, map_metrics
+
+        seen = coverage_mask(coverage)
+        metrics["bands"] = summarize_realizations(
+            [metrics["bands"]] + [{b: map_metrics(x_r[j, 0, i], x_true[i], grid, seen)
+                                   for i, b in enumerate(exp.scene.bands)}
+                                  for j in range(len(x_r))], ())[0]
     metrics["realizations"] = len(x_r) + 1
     metrics["spread"] = combined[0]["spread"]
     metrics["realization_rule"] = ("repeat j >= 1 draws the noise of level k from "
-                                   "default_rng([noise.seed, k, j]); metrics are means over the "
-                                   "repeats, spread: sample std, standard error of the mean, "
-                                   "extremes; maps, figures, std_calibration and bands are of "
-                                   "repeat 0")
+                                   "default_rng([noise.seed, k, j]); metrics (bands too) are "
+                                   "means over the repeats, spread: sample std, standard error "
+                                   "of the mean, extremes; maps, figures and std_calibration "
+                                   "are of repeat 0")
     if "runs" in metrics:
         metrics["runs"] = combined
     metrics["headline_run"] = S.run_label(combined[0])
@@ -264,7 +272,7 @@ def _run_title(run, prefix=""):
     pm = {q: f" +- {sp[q]['std']:.2f}" if q in sp else "" for q in ("psnr_db", "pearson_r")}
     return (f"{prefix}{run['noise_psnr_db']:g} dB noise: PSNR {run['psnr_db']:.1f}"
             f"{pm['psnr_db']} dB, r = {run['pearson_r']:.3f}{pm['pearson_r']}"
-            + (f"\n(mean of {k}; map of realization 0)" if k > 1 else ""))
+            + (f"\n(mean +- std of {k} noise draws; map of draw 0)" if k > 1 else ""))
 
 
 def disk_panel(ax, eph, tr, t, zoom=True):
@@ -321,7 +329,7 @@ def _limb_inset(ax, tr, radius_arcsec, n_show=12):
     ins.set_aspect("equal")
     ins.set_xticks([])
     ins.set_yticks([])
-    ins.set_title(f"line {mid}: the first {len(c)} of {len(on_line)} points, {res:g}\" apart",
+    ins.set_title(f"line {mid}: the first {len(c)} of {len(on_line)}\npoints, {res:g}\" apart",
                   fontsize=7, color="w", pad=2,
                   bbox={"facecolor": "black", "alpha": 0.75, "pad": 1.5, "edgecolor": "none"})
     for side in ins.spines.values():
@@ -352,7 +360,8 @@ def fig3_figure(path, ctx, metrics):
     _map_axes(axes[0, 1], grid, _rgb(grid, x_true, bands, scale, seen),
               f"(b) visible to both Sun and Moon: {int(seen.sum())} of {grid.n_pix} pixels")
     plots.map_panel(axes[0, 2], grid, coverage / max(coverage.max(), 1e-300),
-                    "(c) contribution per unit albedo (column sums of A)", cmap="inferno",
+                    "(c) contribution per unit albedo (column sums of A); tan: unseen",
+                    cmap="inferno",
                     vmin=0, vmax=1, mask=seen, label="relative")
     for ax in axes[0, 3:]:
         ax.axis("off")

@@ -67,6 +67,9 @@ BAD = [
     ("outside DE421", lambda d: d["time"].update(start="1850-01-01T00:00:00Z"), "time.start"),
     ("out of the calendar", lambda d: d["time"].update(start="0001-01-01T00:30:00+01:00"),
      "time.start"),
+    ("an offset of 25 h", lambda d: d["time"].update(start="2010-02-20T00:00:00+25:00"),
+     "time.start: '2010-02-20T00:00:00+25:00' must be an ISO 8601 UTC time like "
+     "2010-01-01T00:00:00Z (its UTC offset must lie between -23:59 and +23:59)"),
     ("unknown site", lambda d: d.update(observer={"site": "paris"}), "observer.site"),
     ("unknown prior", lambda d: d.update(reconstruction={"prior": "tv"}),
      "reconstruction.prior"),

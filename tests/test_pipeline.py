@@ -364,3 +364,22 @@ def test_stage_keys_follow_the_contents_of_the_files_a_config_names(tmp_path):
     (tmp_path / "times.txt").write_text("2010-02-20T01:00:00Z\n")
     third = keys()
     assert all(third[s] != second[s] for s in first)
+
+
+def test_one_duration_written_three_ways_is_one_experiment(tmp_path):
+    """``time.step`` 20min, ``20 min`` and 1200s are the same step: the same keys, so a
+    respelt step reuses the cache; 21min is another experiment."""
+    import yaml
+
+    from moonshine.cache import Cache
+    from moonshine.config import load
+    from moonshine.pipeline import plan
+
+    def keys(step):
+        cfg = yaml.safe_load(open(ROOT / "configs" / "ci-small.yaml"))
+        cfg["time"]["step"] = step
+        (tmp_path / "exp.yaml").write_text(yaml.safe_dump(cfg))
+        return [r["key"] for r in plan(load(tmp_path / "exp.yaml"), Cache(tmp_path))]
+
+    assert keys("20min") == keys("20 min") == keys("1200s") == keys("1200 sec")
+    assert keys("21min")[0] != keys("20min")[0]

@@ -359,10 +359,13 @@ def test_realizations_average_independent_noise_draws(tmp_path):
         assert r3["spread"]["psnr_db"]["std"] == pytest.approx(values.std(ddof=1), abs=1e-12)
         assert len(set(np.round(values, 9))) == 3
     assert m3["psnr_db"] == m3["runs"][0]["psnr_db"]
-    # r and SSIM of several bands: the means of the bands' (repeat 0's here)
-    for key in ("pearson_r", "ssim"):
-        assert m1[key] == pytest.approx(np.mean([m1["bands"][b][key] for b in "rgb"]))
-        assert all(m3["bands"][b][key] == m1["bands"][b][key] for b in "rgb")
+    # r and SSIM of several bands: the means of the bands', with the repeats the means of
+    # the repeats' (the summary's "r the mean of 3 bands'" holds for both)
+    for m in (m1, m3):
+        for key in ("pearson_r", "ssim"):
+            assert m[key] == pytest.approx(np.mean([m["bands"][b][key] for b in "rgb"]),
+                                           abs=1e-12)
+    assert all(m3["bands"][b]["psnr_db"] != m1["bands"][b]["psnr_db"] for b in "rgb")
     assert (m1["headline_run"], m3["headline_run"]) == ("40 dB",
                                                         "40 dB, the mean of 3 realizations")
 

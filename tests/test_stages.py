@@ -43,6 +43,22 @@ def test_fig4_region_geometry():
     np.testing.assert_allclose(new[inside], (cos_t * cos_z)[inside], rtol=0, atol=1e-12)
 
 
+def test_fig4_regions_outside_the_papers_instants_are_observed_ones():
+    """A run that misses the paper's Fig. 4 instants shows three it observed (here the
+    observed instants 40-59 of 100 hourly ones in 2011), never a daytime instant."""
+    from moonshine.stages import _fig4_regions
+
+    n = 100
+    utc = np.datetime64("2011-03-01T00:00:00") + np.arange(n) * np.timedelta64(1, "h")
+    eph = {"utc": np.array([f"{u}Z".encode() for u in utc]),
+           "sun_km": np.tile([1.496e8, 0.0, 0.0], (n, 1)),
+           "moon_km": np.tile([384400.0, 0.0, 0.0], (n, 1)),
+           "earth_rot": np.tile(np.eye(3), (n, 1, 1))}
+    observed = np.repeat(np.arange(40, 60), 3)  # rows: several points per instant
+    rows, labels, title = _fig4_regions(eph, LatLonGrid(12, 6), observed)
+    assert labels == [f"{utc[i]}Z" for i in (43, 49, 55)] and "observed" in title
+
+
 def test_noise_from_psnr():
     y = np.array([[1.0, -4.0, 2.0]])
     assert np.allclose(noise_sigma(y, 60.0), 4.0e-3)
