@@ -426,6 +426,13 @@ class Brdf(Strict):
         return self
 
 
+#: No lunar point farther than this from the mean sub-Earth point (0 N, 0 E) ever sees
+#: the Earth: 90 deg, plus the optical librations (7.9 deg in longitude, 6.9 in latitude:
+#: at most 10.5 together), the diurnal libration (~1 deg), the Earth's angular radius
+#: from the Moon (0.95 deg) and the lunar radius over the distance (0.26 deg), rounded up.
+FAR_SIDE_DEG = 103.0
+
+
 class LunarPoint(Strict):
     lat_deg: Float = Field(ge=-90, le=90)
     lon_deg: Float = Field(ge=-180, le=360)
@@ -577,7 +584,17 @@ class Target(Strict):
         if isinstance(v, dict):
             return RimSampling.model_validate(v)
         if isinstance(v, list) and v:
-            return [LunarPoint.model_validate(p) for p in v]
+            points = [LunarPoint.model_validate(p) for p in v]
+            for i, p in enumerate(points):
+                gamma = math.degrees(math.acos(math.cos(math.radians(p.lat_deg))
+                                               * math.cos(math.radians(p.lon_deg))))
+                if gamma > FAR_SIDE_DEG:
+                    raise ValueError(
+                        f"has a far-side point: [{i}] (lat_deg {p.lat_deg:g}, lon_deg "
+                        f"{p.lon_deg:g}) lies {gamma:.0f} deg from the Moon's mean sub-Earth "
+                        "point (0, 0) and never sees the Earth; give points within "
+                        f"{FAR_SIDE_DEG:g} deg of it")
+            return points
         raise ValueError("must be bbso10, a list of {lat_deg, lon_deg}, "
                          "or {lines, points, resolution_arcsec}")
 

@@ -329,10 +329,13 @@ def read_photometry(path, bands, strict=False, span=None, sites=()):
         if header is None:
             header = [h.strip().lower() for h in fields]
             need = {"utc", "observatory", "band", "uncertainty"}
-            if not need <= set(header) or not {"magnitude", "flux"} & set(header):
+            missing = sorted(need - set(header)) + ([] if {"magnitude", "flux"} & set(header)
+                                                    else ["magnitude or flux"])
+            if missing:
                 raise PhotometryError(
-                    f"{path}:{number}: header {raw.strip()!r} must name the columns utc, "
-                    "observatory, band, magnitude and/or flux, uncertainty")
+                    f"{path}:{number}: header {raw.strip()!r} lacks {', '.join(missing)}: it "
+                    "must name the columns utc, observatory, band, magnitude and/or flux, "
+                    "uncertainty")
             if len(set(header)) != len(header):
                 raise PhotometryError(f"{path}:{number}: header repeats a column name")
             ignored = [h for h in header if h not in need | {"magnitude", "flux"}]

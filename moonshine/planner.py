@@ -386,7 +386,8 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
                     f"(ranks {int(design.ranks.min())}-{int(design.ranks.max())}), "
                     "Woodbury updates",
                "n_candidates": int(n_cand), "n_candidate_nights": int(len(blocks)),
-               "n_pixels": int(grid.n_pix), "noise_sigma": sigma, "noise_psnr_db": psnr,
+               "n_pixels": int(grid.n_pix), "band": exp.scene.bands[0],
+               "noise_sigma": sigma, "noise_psnr_db": psnr,
                "prior_lambda": lam,
                "prior": "Gaussian derivative prior, lam by type-II ML on a pilot "
                         f"campaign (the {budget} evenly spread {unit}, own noise draw)",
@@ -400,7 +401,7 @@ def run_plan(exp, cache_dir, budget=None, nights=None, progress=None):
 
     def build(tmp):
         _write_schedule(tmp / "schedule.csv", design, utc, sites, bins, blocks, nights)
-        (tmp / "plan.md").write_text(comparison_table(runs))
+        (tmp / "plan.md").write_text(comparison_table(runs, exp.scene.bands))
         with h5py.File(tmp / "plan.h5", "w") as f:
             for name, (std, mean, rows) in maps.items():
                 f[f"x_std_{name}"] = std
@@ -439,11 +440,15 @@ def _resolution(rows, sigma, grid, lam, Qp):
     return resolution_of(Aw.T @ Aw, lam * Qp, grid)
 
 
-def comparison_table(runs):
+def comparison_table(runs, bands=("gray",)):
     """Markdown table: planned, random (mean and spread of the draws) and uniform; for a
-    budget of nights, a note that the designs then differ in their numbers of times."""
+    budget of nights, a note that the designs then differ in their numbers of times; of
+    several ``bands``, which one was planned and scored."""
     head = ("| design | observations | mean posterior std | PSNR (dB) | r | SSIM |\n"
             "|---|---|---|---|---|---|\n")
+    if len(bands) > 1:
+        head = (f"Planned and scored in the band {bands[0]}, the first of scene.bands "
+                f"({', '.join(bands)}).\n\n" + head)
     if any(r["variant"] == "random" for r in runs):
         head = "Random draws: mean +- standard deviation over the draws.\n\n" + head
     counts = {r["n_observations"] for r in runs}

@@ -109,14 +109,9 @@ def load_observations(exp, warn=True):
     phot = _read_once(observations_path(exp), tuple(band_names(exp.scene.body)),
                       exp.observations.strict, (parse_utc(t.start), parse_utc(t.stop)),
                       tuple(exp.observations.sites))
-    if phot.problems and warn:
-        shown = "; ".join(phot.messages(5))
-        more = f" (and {len(phot.problems) - 5} more)" if len(phot.problems) > 5 else ""
-        warnings.warn(f"skipped {len(phot.problems)} bad row(s) of {phot.path}: {shown}{more}",
-                      stacklevel=2)
     if not len(phot.line):
-        why = f"{len(phot.problems)} bad" + (f", first {phot.messages(1)[0]}"
-                                             if phot.problems else "")
+        why = f"{len(phot.problems)} bad" + ("" if not phot.problems else
+                                             ", first line {}: {}".format(*phot.problems[0]))
         raise ValueError(f"{phot.path}: no usable rows ({why}; {len(phot.outside)} outside the "
                          f"time window {t.start} .. {t.stop})")
     # A band needs a measured value (or, to be simulated, a stated uncertainty).
@@ -124,9 +119,15 @@ def load_observations(exp, warn=True):
     present = set(phot.band[np.isfinite(valued)])
     missing = [b for b in exp.scene.bands if b not in present]
     if missing:
-        raise ValueError(f"scene.bands: {', '.join(missing)} ha{'s' if len(missing) == 1 else 've'}"
-                         f" no usable row in {phot.path} (its bands: "
-                         f"{', '.join(sorted(present)) or 'none'}); list only those bands")
+        raise ValueError(f"{exp._path}: scene.bands: {', '.join(missing)} "
+                         f"ha{'s' if len(missing) == 1 else 've'} no usable row in {phot.path} "
+                         f"(its bands: {', '.join(sorted(present)) or 'none'}); list only "
+                         "those bands")
+    if phot.problems and warn:  # after the refusals, which say it in their one line
+        shown = "; ".join(phot.messages(5))
+        more = f" (and {len(phot.problems) - 5} more)" if len(phot.problems) > 5 else ""
+        warnings.warn(f"skipped {len(phot.problems)} bad row(s) of {phot.path}: {shown}{more}",
+                      stacklevel=2)
     return phot
 
 

@@ -70,6 +70,10 @@ BAD = [
     ("an offset of 25 h", lambda d: d["time"].update(start="2010-02-20T00:00:00+25:00"),
      "time.start: '2010-02-20T00:00:00+25:00' must be an ISO 8601 UTC time like "
      "2010-01-01T00:00:00Z (its UTC offset must lie between -23:59 and +23:59)"),
+    ("a far-side lunar point", lambda d: d.update(target={"sample_points": [
+        {"lat_deg": 10, "lon_deg": 20}, {"lat_deg": 10, "lon_deg": 200}]}),
+     "has a far-side point: [1] (lat_deg 10, lon_deg 200) lies 158 deg from the Moon's mean "
+     "sub-Earth point (0, 0) and never sees the Earth; give points within 103 deg of it"),
     ("unknown site", lambda d: d.update(observer={"site": "paris"}), "observer.site"),
     ("unknown prior", lambda d: d.update(reconstruction={"prior": "tv"}),
      "reconstruction.prior"),

@@ -176,8 +176,8 @@ def test_window_rows_are_counted_not_dropped(tmp_path):
 
 
 @pytest.mark.parametrize("header, fragment", [
-    ("utc,observatory,band,uncertainty", "must name the columns"),
-    ("utc,observatory,band,magnitude", "must name the columns"),
+    ("utc,observatory,band,uncertainty", "lacks magnitude or flux: it must name the columns"),
+    ("utc,observatory,band,magnitude", "lacks uncertainty: it must name"),
     ("utc,observatory,band,magnitude,magnitude,uncertainty", "repeats a column"),
 ])
 def test_bad_header_is_refused_with_its_line(tmp_path, header, fragment):

@@ -370,10 +370,20 @@ def test_a_band_without_usable_rows_is_refused_before_any_stage(tmp_path):
     for args in (("validate",), ("run", "--cache-dir", tmp_path / "cache")):
         r = run_cli(args[0], path, *args[1:])
         assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
-        assert r.stderr.strip().splitlines()[-1] == (
-            f"error: scene.bands: B has no usable row in {tmp_path / 'phot.csv'} (its bands: "
-            "V); list only those bands")
+        assert r.stderr.strip().splitlines() == [
+            f"error: {path}: scene.bands: B has no usable row in {tmp_path / 'phot.csv'} "
+            "(its bands: V); list only those bands"]
     assert not (tmp_path / "cache").exists() and not (tmp_path / "results").exists()
+
+
+def test_a_lenient_file_without_a_usable_row_is_one_line(tmp_path):
+    """Every row bad and skipped: one line, the refusal naming the first bad row, no
+    separate warning of the skipped rows before it."""
+    r = run_cli("validate", photometry_config(tmp_path, [ROWS[6]]))
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        f"error: {tmp_path / 'phot.csv'}: no usable rows (1 bad, first line 2: uncertainty "
+        "-0.01 must be > 0; 0 outside the time window 2010-01-01T00:00:00Z .. "
+        "2010-03-01T00:00:00Z)"], r.stderr
 
 
 def test_editing_the_photometry_file_recomputes(tmp_path, monkeypatch):

@@ -195,7 +195,8 @@ def test_a_network_budget_is_bounded_by_instants_of_every_site(tmp_path):
 
 
 def test_comparison_table_says_when_a_budget_of_nights_holds_unequal_counts():
-    """Equal counts print once (no '+- 0'); a budget of nights with unequal counts says so."""
+    """Equal counts print once (no '+- 0'); a budget of nights with unequal counts says so;
+    of several bands, the one planned."""
     from moonshine.planner import comparison_table
 
     def run(variant, n_obs, unit):
@@ -214,3 +215,7 @@ def test_comparison_table_says_when_a_budget_of_nights_holds_unequal_counts():
     fewer = comparison_table([run("planned", 61, "nights"), run("random", 70, "nights"),
                               run("random", 78, "nights"), run("uniform", 71, "nights")])
     assert "the planned nights hold fewer than the others' mean, 61 against 73" in fewer
+    several = comparison_table([run("planned", 5, "times")], ("315nm", "V", "B"))
+    assert several.startswith("Planned and scored in the band 315nm, the first of scene.bands "
+                              "(315nm, V, B).")
+    assert "the band" not in times  # one band: nothing to say
