@@ -72,14 +72,18 @@ def _cell(m, key, path):
         allowed = "a number (or an object of numbers)"
     if not ok:
         raise TableError(f"{path}: {key} is {json.dumps(v)}, must be {allowed}")
-    return _fmt(v)
+    return _fmt(v, count=key.startswith("n_"))
 
 
-def _fmt(v):
+def _fmt(v, count=False):
+    """A score to 3 decimals (2 from 10 on); a count (``count``) as given, a mean over
+    repeats to its significant digits (1970.5, not 1970.50)."""
+    if isinstance(v, float) and count:
+        return f"{v:.6g}"
     if isinstance(v, float):
         return f"{v:.3f}" if abs(v) < 10 else f"{v:.2f}"
     if isinstance(v, dict):  # per part, e.g. the sculpture's observations per scene
-        return ", ".join(f"{k} {_fmt(x)}" for k, x in v.items())
+        return ", ".join(f"{k} {_fmt(x, count)}" for k, x in v.items())
     return "" if v is None else str(v)
 
 

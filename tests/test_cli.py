@@ -125,6 +125,7 @@ def test_table_of_metrics(tmp_path):
     d = tmp_path / "exp"
     d.mkdir()
     (d / "metrics.json").write_text('{"psnr_db": 20.5, "n_observations": 10, '
+                                    '"n_pixels_seen": 2000.0, "n_pixels_scored": 1970.5, '
                                     '"uniform_fit": {"psnr_db": 12.25}, '
                                     '"runs": [{"n": 3, "psnr_db": 1.0, "pearson_r": 0.5}]}')
     r = run_cli("table", d, cwd=tmp_path)
@@ -132,6 +133,7 @@ def test_table_of_metrics(tmp_path):
     head, _, row = r.stdout.strip().splitlines()
     cells = dict(zip(head.split(" | "), row.split(" | "), strict=True))
     assert cells["PSNR uniform fit (dB)"] == "12.25"
+    assert cells["pixels seen / scored"] == "2000 / 1970.5"  # counts averaged over repeats
     r = run_cli("table", "--runs", d, cwd=tmp_path)
     assert r.returncode == 0 and "| 3 | 1.000 | 0.500 |" in r.stdout
     (d / "metrics.json").write_text('{"runs": [{"n": 3, "psnr_db": 1.0, "pearson_r": 0.5, '
