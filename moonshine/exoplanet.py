@@ -552,6 +552,9 @@ def estimate_spin(t_jd, y, sigma, orbit, template, grid, radius_km, brdf,
        maximum, then (``refine``) Nelder-Mead on (frequency, obliquity, azimuth) on
        ``grid`` from the ``n_starts`` best local maxima of each grid, restarted on a
        smaller simplex while that gains; the highest evidence wins.
+    4. (``refine``) Lines through the best point in azimuth (+- two grid steps) and
+       obliquity (+- one), on steps of a fifteenth of the grid's, for a narrower peak
+       beside it; a fine climb from a line's best if it is higher, at most twice.
 
     ``template`` (a :class:`Spin`) supplies the gauge that a light curve cannot fix: the
     epoch and the prime meridian angle (the longitude origin of the map); its period and
@@ -638,12 +641,12 @@ def estimate_spin(t_jd, y, sigma, orbit, template, grid, radius_km, brdf,
     a, b = cells[0]
     best, best_val = np.array([f_best, obliquities[a], azimuths[b]]), float(ev1[a, b])
     scale0 = np.array([step, obliquity_step_deg / 2, azimuth_step_deg / 2])
-    ends = [(best, best_val)]  # where each refinement stopped
-    for start in starts if refine else ():
+    def climb(start, shrinks=(1.0, 0.25, 0.0625)):
+        """Nelder-Mead from ``start``: ``(point, log evidence)``.  The peak is narrow (a
+        degree at 60 dB) and a simplex collapses short of it: restarted on a finer simplex
+        from where it stopped, while that gains."""
         start, val = np.array(start), -np.inf
-        # The peak is narrow (a degree at 60 dB) and a simplex collapses short of it:
-        # restarted on a finer simplex from where it stopped, while that gains.
-        for shrink in (1.0, 0.25, 0.0625):
+        for shrink in shrinks:
             scale = scale0 * shrink
 
             def point(p, start=start, scale=scale):
@@ -658,9 +661,30 @@ def estimate_spin(t_jd, y, sigma, orbit, template, grid, radius_km, brdf,
             if -res.fun <= val + 0.5:
                 break
             start, val = np.array(point(res.x)), float(-res.fun)
-        ends.append((start, val))
-        if val > best_val:
-            best, best_val = start, val
+        return start, val
+
+    ends = [(best, best_val)]  # where each refinement stopped
+    for start in starts if refine else ():
+        ends.append(climb(start))
+        if ends[-1][1] > best_val:
+            best, best_val = ends[-1]
+    # At 60 dB over a year the true spin can be a needle a few degrees wide, 1,000s of
+    # nats above the valleys around it, next to the peak climbed (82 h, obliquity 130:
+    # peaks at azimuths 217.5 and 235, 3 deg wide): lines through the best point in
+    # azimuth (+- two grid steps) and obliquity (+- one), on steps of 1/15 of the grid's,
+    # and a fine climb from a line's best while that gains.
+    az_line = np.arange(-30, 31) * azimuth_step_deg / 15.0
+    obl_line = np.arange(-15, 16) * obliquity_step_deg / 15.0
+    for _ in range(2 if refine else 0):
+        f0, e0, p0 = best
+        line = [(f0, e0, p0 + d) for d in az_line if d != 0]
+        line += [(f0, e0 + d, p0) for d in obl_line if d != 0 and 0.0 <= e0 + d <= 180.0]
+        vals = [score(*p) for p in line]
+        k = int(np.argmax(vals))
+        if vals[k] <= best_val + 0.5:
+            break
+        ends.append(climb(line[k], shrinks=(0.0625, 0.015625)))
+        best, best_val = max((best, best_val), ends[-1], key=lambda e: e[1])
     f, eps, phi = best
 
     # The uncertainty: the profiled evidence as a likelihood of the spin (flat prior).

@@ -213,7 +213,7 @@ def _fit_inputs(exp, tr):
 
 
 @_exoplanet_stage("reconstruct", sections=("reconstruction", "grid", "target", "scene.brdf"),
-                  blind_version="5")
+                  blind_version="6")
 def exo_reconstruct_stage(ctx, out):
     exp = ctx.exp
     base = STAGES[(KIND, "reconstruct")].base
