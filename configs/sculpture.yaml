@@ -3,7 +3,9 @@
 # self-occluding shape, all lit by the same distant sky (HEALPix nside 4, 192 directions).
 name: sculpture
 kind: sculpture
-noise: {psnr_db: [20, 40, 60, 80], seed: 1}
+# Each level is 8 independent noise draws (their mean and its standard error): one draw
+# of the 20 dB pinhole scatters by 2 dB.
+noise: {psnr_db: [20, 40, 60, 80], seed: 1, realizations: 8}
 sculpture:
   grid: {kind: healpix, nside: 4}
   albedo: 0.5

@@ -13,6 +13,7 @@ key keeps concurrent runs from computing one stage twice.
 """
 
 import contextlib
+import errno
 import fcntl
 import hashlib
 import json
@@ -193,7 +194,8 @@ class Cache:
                 Path(tmp).unlink(missing_ok=True)
                 if isinstance(e, CacheError):  # the stage's own refusal, in its own words
                     raise
-                if isinstance(e, OSError) and e.errno in (28, 30, 13):  # ENOSPC, EROFS, EACCES
+                if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EROFS,
+                                                          errno.EACCES):
                     raise CacheError(f"cannot write {final}: {e.strerror}") from None
                 # HDF5 reports a full disk as a failed file operation, without an errno.
                 if getattr(e, "errno", None) is None and \

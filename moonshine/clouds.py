@@ -50,6 +50,7 @@ from scipy.optimize import brentq
 from scipy.special import ive, ndtr, ndtri, sph_legendre_p_all
 
 from .constants import EARTH_RADIUS_KM
+from .grids import great_circle_rad
 
 MEAN_COVER = 0.64  # the paper (from ISCCP); ISCCP C 0.63, D 0.66-0.68
 CLOUD_ALBEDO = 0.6  # typical clouds 0.4-0.6, optically thick 0.7-0.8
@@ -274,15 +275,6 @@ class DeviationCovariance:
         from moonshine.inference.marginal import exponential_covariance
 
         return exponential_covariance(grid, self.sigma[band], self.length_deg[band])
-
-
-def great_circle_rad(normals_a, normals_b):
-    """Great-circle angle (rad) between unit vectors ``(n, 3)`` and ``(m, 3)``: ``(n, m)``.
-
-    ``2 asin(|a - b| / 2)`` (accurate at small angles, unlike ``acos`` of a dot).
-    """
-    diff = normals_a[:, None, :] - normals_b[None, :, :]
-    return 2.0 * np.arcsin(np.clip(np.linalg.norm(diff, axis=-1) / 2.0, 0.0, 1.0))
 
 
 def _fit_exponential_length(gamma, corr, weights, max_gamma):

@@ -496,7 +496,7 @@ class Orbit(Strict):
         # (moonshine.exoplanet has the exact one, but imports the numba kernels).
         a = self.semi_major_axis_au or (self.star_mass_msun
                                         * (self.period_days / 365.25) ** 2) ** (1 / 3)
-        radius_au = 0.00465047 * self.star_radius_rsun  # R_sun = 695,700 km
+        radius_au = SUN_RADIUS_AU * self.star_radius_rsun
         if a * (1 - self.eccentricity) <= radius_au:
             raise ValueError(f"the orbit (a = {a:.3g} AU, e = {self.eccentricity:g}) passes "
                              f"inside its star (radius {radius_au:.3g} AU); lengthen "
@@ -613,7 +613,13 @@ class Truth(Strict):
         return self
 
 
+#: The Sun's radius in AU: ``constants.SUN_RADIUS_KM / constants.AU_KM`` (IAU 2015
+#: nominal 695,700 km), tied to them by a test.
+SUN_RADIUS_AU = 695_700.0 / 149_597_870.7
+
+
 class Clouds(Strict):
+    # moonshine.clouds' defaults (a test ties them), written here: clouds imports scipy.
     mean_cover: Float = Field(0.64, gt=0, lt=1)
     lifetime_days: Float = Field(3.0, gt=0, le=365)
     albedo: Float = Field(0.6, ge=0, le=1)
@@ -674,13 +680,14 @@ class Scene(Strict):
 class Noise(Strict):
     """Simulated measurement noise.
 
-    ``realizations``: independent repeats of the simulated measurement (rim and planet
-    kinds): repeat ``j >= 1`` redraws the noise of level ``k`` from
-    ``default_rng([seed, k, j])`` and, in planet experiments, each ``random`` subset of
-    times from ``default_rng([sampling.seed, j])``; repeat 0 is the single-realization
-    experiment.  ``metrics.json`` then reports per run the mean over the repeats and
-    their spread.  Left out of the serialized config when 1, so the cache keys of
-    single-realization experiments do not depend on it.
+    ``realizations``: independent repeats of the simulated measurement (rim, planet and
+    sculpture kinds): repeat ``j >= 1`` redraws the noise of level ``k`` from
+    ``default_rng([seed, k, j])`` (a sculpture's scene ``s`` from ``[seed, s, k, j]``)
+    and, in planet experiments, each ``random`` subset of times from
+    ``default_rng([sampling.seed, j])``; repeat 0 is the single-realization experiment.
+    ``metrics.json`` then reports per run the mean over the repeats and their spread.
+    Left out of the serialized config when 1, so the cache keys of single-realization
+    experiments do not depend on it.
     """
 
     psnr_db: Any = 60.0
@@ -815,7 +822,8 @@ class SculptureGrid(Strict):
     """The lighting directions (the unknown x) of the sculpture experiment."""
 
     kind: Literal["healpix"] = "healpix"
-    nside: Pow2 = Field(4, ge=1, le=512)
+    # 12,288 directions at 32: the dense posterior's 1.2 GB; 64 would need 19 GB.
+    nside: Pow2 = Field(4, ge=1, le=32)
 
 
 class SculptureSphere(Strict):
@@ -844,6 +852,11 @@ class SculptureCoded(Strict):
             raise ValueError(f"the coded mask would be {side:.3g} cells on a side "
                              "(receivers_per_side + 2 mask_height tan(max_zenith_deg)), "
                              "at most 4096")
+        n_cells = math.ceil(side) ** 2
+        if round(self.open_fraction * n_cells) < 1:
+            raise ValueError(f"open_fraction {self.open_fraction:g} of the mask's {n_cells} "
+                             "cells opens none: no light reaches the receivers; give at "
+                             f"least {1 / n_cells:.2g}")
         return self
 
 
@@ -873,6 +886,11 @@ class SculptureTruth(Strict):
     sun_radiance: Float = Field(3.0, ge=0, le=1e6)
 
 
+#: Most rays (camera samples x fine light directions) a sculpture scene may cast: its
+#: arrays then hold up to 0.8 GB each (the defaults cast at most 2.4e6).
+MAX_RAYS = 1e8
+
+
 class Sculpture(Strict):
     """The ``sculpture`` section (``moonshine.sculpture_analysis``); every field optional.
 
@@ -898,6 +916,25 @@ class Sculpture(Strict):
     max_iter: Int = Field(40, ge=1, le=1000)
 
     _strength = field_validator("strength")(_auto_or_positive)
+
+    @model_validator(mode="after")
+    def _ray_count(self):
+        # The ray casting holds (camera samples x fine light directions) float64 arrays.
+        rows_of = {"sphere": lambda s: 12 * s.camera_nside**2,
+                   "coded": lambda s: s.receivers_per_side**2, "complex": lambda s: s.n_camera}
+        for scene in self.scenes:
+            if scene == "pinhole":
+                continue
+            sub = getattr(self, scene)
+            rows = rows_of[scene](sub)
+            n_fine = 12 * (self.grid.nside * sub.supersample) ** 2
+            if rows * n_fine > MAX_RAYS:
+                raise ValueError(
+                    f"{scene}: {rows:,} camera samples x {n_fine:,} light directions (12 "
+                    f"(grid.nside x {scene}.supersample)^2) are {rows * n_fine:.3g} rays, "
+                    f"above {MAX_RAYS:.0e} ({8 * rows * n_fine / 2**30:.3g} GiB per array); "
+                    "lower them")
+        return self
 
     @model_validator(mode="after")
     def _once_each(self):
@@ -1032,8 +1069,8 @@ class Experiment(Strict):
         if self.kind == "rim" and not isinstance(self.target.sample_points, RimSampling):
             raise ValueError("a rim experiment needs target.sample_points: "
                              "{lines, points, resolution_arcsec}")
-        if self.noise.realizations > 1 and self.kind not in ("rim", "planet"):
-            raise ValueError("noise.realizations > 1 is for kinds rim and planet")
+        if self.noise.realizations > 1 and self.kind not in ("rim", "planet", "sculpture"):
+            raise ValueError("noise.realizations > 1 is for kinds rim, planet and sculpture")
         if self.noise.realizations > 1 and self.observations is not None:
             raise ValueError("noise.realizations > 1 repeats a simulation: it does not apply "
                              "to observations.file")

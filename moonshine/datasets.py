@@ -188,7 +188,8 @@ def _color_bands(channels, bands):
 
 
 def _image_area_weights(h, w):
-    """Relative area of each row of an ``h x w`` equirectangular image, ``(h, 1)``."""
+    """Relative area of each pixel of an ``h x w`` equirectangular image, ``(h, w)``
+    (each row's: ``sin`` of its edge latitudes' difference)."""
     edges = np.radians(90.0 - np.arange(h + 1) * 180.0 / h)
     return (np.sin(edges[:-1]) - np.sin(edges[1:]))[:, None] * np.ones((1, w))
 

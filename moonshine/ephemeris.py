@@ -78,6 +78,14 @@ def timescale():
         return load.timescale(builtin=True)
 
 
+def utc_offsets(epoch, seconds):
+    """Skyfield times ``seconds`` (array) after ``epoch`` (an aware UTC datetime), added to
+    the UTC seconds field as Skyfield's ``Timescale.utc`` does (a step over a leap second
+    is one UTC second)."""
+    return timescale().utc(epoch.year, epoch.month, epoch.day, epoch.hour, epoch.minute,
+                           epoch.second + epoch.microsecond * 1e-6 + np.asarray(seconds))
+
+
 def earth_rotation_angle(jd_ut1):
     """Earth rotation angle in radians (IERS Conventions 2010, eq. 5.15)."""
     du = np.asarray(jd_ut1) - J2000

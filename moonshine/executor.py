@@ -386,8 +386,8 @@ def transfer_rows(executor, geometry, kernel, kept=None, rows_per_task=None):
     :class:`EarthshineKernel`; ``kept``: the times with a usable lunar point
     (computed with :func:`moonshine.transport.earthshine.usable_times` if None).
     Each task gets only its times' geometry.  Yields ``(time_index, rows,
-    n_points)`` as :func:`moonshine.transport.earthshine.earthshine_chunks` does, with
-    at most ``2 * n_workers`` tasks' rows alive at once.
+    n_points)``: indices into the candidate times, rows of ``A`` and the number of usable
+    points averaged in each row, with at most ``2 * n_workers`` tasks' rows alive at once.
     """
     from .transport import earthshine
 

@@ -38,13 +38,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .constants import AU_KM, DAY_S, SOLAR_FLUX_1AU
+from .constants import AU_KM, DAY_S, SOLAR_FLUX_1AU, SUN_RADIUS_KM
 from .transport.planet import planet_matrix
 
 #: Parsec in km (IAU 2015 Resolution B2: 648000/pi au).
 PC_KM = 648_000.0 / np.pi * AU_KM
-#: Nominal solar radius, km (IAU 2015 Resolution B3).
-R_SUN_KM = 695_700.0
 #: Nominal solar mass parameter GM, km^3/s^2 (IAU 2015 Resolution B3).
 GM_SUN_KM3_S2 = 1.3271244e11
 
@@ -205,7 +203,7 @@ def occulted(planet_km, orbit):
     in projection; ``planet_km`` ``(N, 3)`` in the sky frame, star at the origin."""
     behind = planet_km[:, 2] < 0
     return behind & (np.hypot(planet_km[:, 0], planet_km[:, 1])
-                     < orbit.star_radius_rsun * R_SUN_KM)
+                     < orbit.star_radius_rsun * SUN_RADIUS_KM)
 
 
 def transfer_matrix(t_jd, orbit, spin, grid, radius_km, brdf, out=None, method="auto"):

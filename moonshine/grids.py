@@ -40,6 +40,15 @@ def normalized(v):
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
+def great_circle_rad(normals_a, normals_b):
+    """Great-circle angle (rad) between unit vectors ``(n, 3)`` and ``(m, 3)``: ``(n, m)``.
+
+    ``2 asin(|a - b| / 2)`` (accurate at small angles, unlike ``acos`` of a dot).
+    """
+    diff = normals_a[:, None, :] - normals_b[None, :, :]
+    return 2.0 * np.arcsin(np.clip(np.linalg.norm(diff, axis=-1) / 2.0, 0.0, 1.0))
+
+
 def _edge_weights(i, j, solid_angle):
     """Prior weight of the difference between pixels i and j: inverse of their mean area.
 

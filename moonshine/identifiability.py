@@ -95,8 +95,9 @@ def resolution_of(AtA, P, grid=None, pixels=None):
 
 
 def _spreads(grid, psf, pixels):
-    cos_d = np.clip(grid.normals[pixels] @ grid.normals.T, -1.0, 1.0)
-    dist = np.degrees(np.arccos(cos_d))  # (k, n_pix)
+    from .grids import great_circle_rad
+
+    dist = np.degrees(great_circle_rad(grid.normals[pixels], grid.normals))  # (k, n_pix)
     w = psf**2 * grid.solid_angle[None, :]
     spread = np.sqrt(np.sum(w * dist**2, axis=1) / np.maximum(np.sum(w, axis=1), 1e-300))
     peak = dist[np.arange(len(pixels)), np.argmax(psf, axis=1)]

@@ -11,7 +11,7 @@ from scipy.ndimage import gaussian_filter
 
 DEFAULT_COVERAGE_THRESHOLD = 1e-3
 #: That rule in words (``metrics.json``'s ``coverage_threshold``).
-COVERAGE_RULE = "coverage > 1e-3 of its maximum"
+COVERAGE_RULE = f"coverage > {DEFAULT_COVERAGE_THRESHOLD:g} of its maximum"
 
 
 def coverage_mask(coverage, threshold=DEFAULT_COVERAGE_THRESHOLD):
@@ -91,28 +91,43 @@ def ssim_map(img1, img2, sigma=1.5, data_range=1.0, k1=0.01, k2=0.03):
     return ((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx * mx + my * my + c1) * (vx + vy + c2))
 
 
-def _ssim_image(grid, x):
-    """A map as the image SSIM windows run over: a lat-lon grid's own; a HEALPix map
-    resampled to about its own resolution (``4 nside x 2 nside``), not the 1-degree
-    display image, whose 1.5-pixel windows would fall inside single cells."""
-    if grid.kind == "healpix":
-        return grid.to_image(x, n_lon=4 * grid.nside, n_lat=2 * grid.nside)
-    return grid.to_image(x)
+def _healpix_image(grid):
+    """``(n_lon, n_lat, factor)``: the lat-lon image SSIM runs on for a HEALPix grid, at
+    ``factor`` times ``4 nside x 2 nside`` (about the grid's own resolution, so that the
+    windows span cells, not the inside of one), the least power of 2 at which its cell
+    centres fall in every pixel: at 1, its 2 nside rows miss half the 4 nside - 1 rings."""
+    factor = 1
+    while True:
+        n_lon, n_lat = 4 * grid.nside * factor, 2 * grid.nside * factor
+        if len(np.unique(grid.to_image(np.arange(grid.n_pix), n_lon, n_lat))) == grid.n_pix:
+            return n_lon, n_lat, factor
+        factor *= 2
 
 
-def ssim(x_hat, x_true, grid, mask=None, **kw):
-    """Mean SSIM of the map images over masked pixels, averaged over bands.
+def ssim(x_hat, x_true, grid, mask=None, sigma=1.5, **kw):
+    """Mean SSIM of the maps over the pixels of ``mask`` (all if None), averaged over
+    bands (:func:`ssim_map`; ``sigma`` in cells of a lat-lon grid).
 
-    Windows are computed on the whole image (:func:`_ssim_image`); ``mask`` only
-    selects which local SSIM values are averaged.
+    Windows run over the whole map; ``mask`` only selects which local values are
+    averaged.  A lat-lon map is its own image.  A HEALPix map is sampled on the image of
+    :func:`_healpix_image` (windows of ``sigma`` times its factor, the same angle), and
+    the local SSIM averaged within each pixel first, so each (equal-area) pixel counts
+    once.
     """
-    a = _ssim_image(grid, np.atleast_2d(np.asarray(x_hat, float)))
-    b = _ssim_image(grid, np.atleast_2d(np.asarray(x_true, float)))
-    s = ssim_map(a, b, **kw)
-    if mask is None:
-        return float(s.mean())
-    m = _ssim_image(grid, np.asarray(mask, float)) > 0.5
-    return float(s[:, m].mean()) if m.any() else float("nan")
+    a, b = (np.atleast_2d(np.asarray(v, float)) for v in (x_hat, x_true))
+    sel = np.ones(grid.n_pix, bool) if mask is None else np.asarray(mask, bool)
+    if not sel.any():
+        return float("nan")
+    if grid.kind != "healpix":
+        s = ssim_map(grid.to_image(a), grid.to_image(b), sigma=sigma, **kw)
+        return float(s[:, grid.to_image(sel)].mean())
+    n_lon, n_lat, factor = _healpix_image(grid)
+    s = ssim_map(grid.to_image(a, n_lon, n_lat), grid.to_image(b, n_lon, n_lat),
+                 sigma=sigma * factor, **kw)
+    pix = grid.to_image(np.arange(grid.n_pix), n_lon, n_lat).ravel()
+    count = np.bincount(pix, minlength=grid.n_pix)
+    per_pixel = np.stack([np.bincount(pix, band.ravel(), grid.n_pix) for band in s]) / count
+    return float(per_pixel[:, sel].mean())
 
 
 def map_metrics(x_hat, x_true, grid, mask=None):

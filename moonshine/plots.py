@@ -176,9 +176,9 @@ def light_curve_figure(path, utc, y, y_pred, sigma, unit="W m$^{-2}$ sr$^{-1}$",
 def visibility_figure(path, grid, x_true, rows, labels, title=""):
     """Fig. 4: the part of the Earth both sunlit and seen from the Moon at a few instants.
 
-    ``rows`` (k, n_pix) are rows of ``A`` (a pixel contributes where its entry is
-    positive); each is drawn over the truth map, its weight as a colour; ``title``: which
-    instants these are.
+    ``rows`` (k, n_pix): each instant's weight of every pixel (e.g.
+    :func:`moonshine.stages.sunlit_and_seen_from_moon`; a pixel contributes where it is
+    positive), drawn over the truth map as a colour; ``title``: which instants these are.
     """
     k = len(rows)
     fig, axes = plt.subplots(1, k, figsize=(5.2 * k, 2.9), constrained_layout=True, squeeze=False)
@@ -186,7 +186,8 @@ def visibility_figure(path, grid, x_true, rows, labels, title=""):
     for ax, row, label in zip(axes[0], rows, labels, strict=True):
         ax.imshow(_image(grid, x_true), extent=grid.extent_deg, origin="upper", cmap="gray",
                   vmin=0, vmax=vmax, aspect="auto", interpolation="nearest")
-        w = np.ma.masked_where(_image(grid, row) <= 0, _image(grid, row / row.max()))
+        w = np.ma.masked_where(_image(grid, row) <= 0,
+                               _image(grid, row / max(float(row.max()), 1e-300)))
         im = ax.imshow(w, extent=grid.extent_deg, origin="upper", cmap="autumn", alpha=0.65,
                        vmin=0, vmax=1, aspect="auto", interpolation="nearest")
         degree_axes(ax, f"{label}: {np.mean(row > 0) * 100:.0f}% of pixels contribute")

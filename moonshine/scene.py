@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from moonshine import clouds, datasets
-from moonshine.constants import EARTH_RADIUS_KM, RADIUS_KM
+from moonshine.constants import RADIUS_KM
 from moonshine.datasets import COLOR_BANDS, MARS_BANDS, DataError
 
 
@@ -109,7 +109,7 @@ def build_scene(scene, grid, bin_day=None, base_dir=None):
                   softness=float(cfg.get("softness", clouds.SOFTNESS)),
                   seed=int(cfg.get("seed", 7)))
     albedo = float(cfg.get("albedo", clouds.CLOUD_ALBEDO))
-    radius = RADIUS_KM.get(body, EARTH_RADIUS_KM)
+    radius = RADIUS_KM[body]
     cover_mean = clouds.expected_cover(grid, params["mean_cover"])
     arrays["cover_mean"] = cover_mean
     arrays["x_true"] = clouds.cloudy_map(x_surface, cover_mean, albedo)

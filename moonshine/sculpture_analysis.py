@@ -32,8 +32,11 @@ from moonshine.config import Sculpture
 from moonshine.grids import coarsen, make_grid, unit_vectors
 from moonshine.inference import accumulate, gaussian_posterior, gaussian_precision, row_chunks
 from moonshine.inference import sparse_map as _sparse_map
-from moonshine.metrics import pearson_r, psnr_db, ssim
+from moonshine.metrics import pearson_r, psnr_db, ssim, summarize_realizations
 from moonshine.transport import sculpture as sc
+
+#: Scores whose spread over noise realizations is reported.
+SPREAD_KEYS = ("psnr_db", "pearson_r", "ssim")
 
 # --- spectra ---------------------------------------------------------------------------
 
@@ -66,7 +69,9 @@ def condition_number(s, n_light=None):
 
 
 def light_per_pixel(A):
-    """Mean row sum of ``A``: a pixel's radiance under uniform unit lighting (albedo units)."""
+    """Mean row sum of ``A``: a camera pixel's radiance under uniform unit incident
+    radiance, a ratio of radiances (the albedo for a bare Lambertian surface, which sees
+    the whole sky)."""
     return float(np.asarray(A).sum(axis=1).mean())
 
 
@@ -150,7 +155,7 @@ def reconstruct(A, y, sigma, D, w, priors=("gaussian", "sparse"), strength="auto
     return {k: v for k, v in out.items() if k in priors}, g.std[0]
 
 
-def evaluate(section, psnr_db_list, seed):
+def evaluate(section, psnr_db_list, seed, realizations=1):
     """Run the experiment; returns ``(metrics, arrays)`` (see :func:`run` for ``metrics``).
 
     ``arrays``: ``x_true`` (n_light,), ``spectra`` {scene: s}, ``x_hat`` and ``x_std``
@@ -186,29 +191,46 @@ def evaluate(section, psnr_db_list, seed):
     for k, name in enumerate(scenes):
         for m, level in enumerate(psnr_db_list):
             sigma = peak[name] / 10 ** (float(level) / 20)
-            rng = np.random.default_rng([int(seed), k, m])
-            y = clean[name] + sigma * rng.standard_normal(clean[name].shape)
-            t0 = time.perf_counter()
-            with warnings.catch_warnings(record=True) as caught:
-                warnings.simplefilter("always")
-                sols, std = reconstruct(scenes[name].A, y, sigma, D, w, cfg["priors"],
-                                        cfg["strength"], cfg["exponent"], cfg["max_iter"])
-            for c in dict.fromkeys(str(c.message) for c in caught):  # say which run
-                warnings.warn(f"sculpture {name} at {float(level):g} dB: {c}", stacklevel=2)
-            dt = (time.perf_counter() - t0) / len(sols)
-            for prior, (xh, info) in sols.items():
-                x_hat[(name, float(level), prior)] = xh
-                x_std[(name, float(level), prior)] = std
-                recon.append({
-                    "scene": name, "noise_psnr_db": float(level), "prior": prior,
-                    "psnr_db": psnr_db(xh, x_true, peak=np.max(x_true)),
-                    "pearson_r": pearson_r(xh, x_true),
-                    "ssim": ssim(xh, x_true, grid, data_range=float(np.max(x_true))),
-                    "n_pixels_seen": int(np.count_nonzero(coverage[name])),
-                    "n_pixels_scored": int(grid.n_pix),  # every direction, seen or not
-                    "snr_db": float(20 * np.log10(clean[name].max() / sigma)),
-                    "sigma": float(sigma), **info, "seconds": dt,
-                })
+            per, said = {}, {}  # prior -> one entry per repeat; warning -> repeats
+            for j in range(realizations):
+                # Repeat 0 is the single-realization experiment's draw.
+                rng = np.random.default_rng([int(seed), k, m] + ([j] if j else []))
+                y = clean[name] + sigma * rng.standard_normal(clean[name].shape)
+                t0 = time.perf_counter()
+                with warnings.catch_warnings(record=True) as caught:
+                    warnings.simplefilter("always")
+                    sols, std = reconstruct(scenes[name].A, y, sigma, D, w, cfg["priors"],
+                                            cfg["strength"], cfg["exponent"], cfg["max_iter"])
+                for c in dict.fromkeys(str(c.message) for c in caught):
+                    said[c] = said.get(c, 0) + 1
+                dt = (time.perf_counter() - t0) / len(sols)
+                for prior, (xh, info) in sols.items():
+                    if j == 0:  # the maps kept are repeat 0's
+                        x_hat[(name, float(level), prior)] = xh
+                        x_std[(name, float(level), prior)] = std
+                    per.setdefault(prior, []).append({
+                        "scene": name, "noise_psnr_db": float(level), "prior": prior,
+                        "psnr_db": psnr_db(xh, x_true, peak=np.max(x_true)),
+                        "pearson_r": pearson_r(xh, x_true),
+                        "ssim": ssim(xh, x_true, grid, data_range=float(np.max(x_true))),
+                        "n_pixels_seen": int(np.count_nonzero(coverage[name])),
+                        "n_pixels_scored": int(grid.n_pix),  # every direction, seen or not
+                        "snr_db": float(20 * np.log10(clean[name].max() / sigma)),
+                        "sigma": float(sigma), **info, "seconds": dt,
+                    })
+            for c, n in said.items():  # once, saying which run
+                warnings.warn(f"sculpture {name} at {float(level):g} dB: {c}"
+                              + (f" (in {n} of {realizations} noise draws)"
+                                 if realizations > 1 else ""), stacklevel=2)
+            for entries in per.values():
+                if realizations == 1:
+                    recon.append(entries[0])
+                    continue
+                mean, spread = summarize_realizations(entries, SPREAD_KEYS)
+                recon.append({**mean, "realizations": realizations, "spread": spread,
+                              "per_realization": [{"realization": j, **{q: e[q] for q in
+                                                   SPREAD_KEYS + ("strength",)}}
+                                                  for j, e in enumerate(entries)]})
     metrics = {
         "runs": runs + recon,
         "noise_reference": cfg["noise_reference"],
@@ -221,8 +243,18 @@ def evaluate(section, psnr_db_list, seed):
         for key in ("psnr_db", "pearson_r", "ssim", "n_pixels_seen", "n_pixels_scored"):
             metrics[key] = first[key]
         metrics["headline_run"] = (f"{first['scene']}, {first['noise_psnr_db']:g} dB, "
-                                   f"{first['prior']} prior: the first of {len(recon)} "
-                                   "reconstructions (all in figures/sculpture_table.md)")
+                                   f"{first['prior']} prior"
+                                   + (f", the mean of {realizations} realizations"
+                                      if realizations > 1 else "")
+                                   + f": the first of {len(recon)} reconstructions (all in "
+                                   "figures/sculpture_table.md)")
+    if realizations > 1:
+        metrics["realizations"] = realizations
+        metrics["realization_rule"] = (
+            "repeat j >= 1 draws the noise of scene k at level m from "
+            "default_rng([noise.seed, k, m, j]), repeat 0 from default_rng([noise.seed, k, "
+            "m]); metrics are means over the repeats, spread: sample std, standard error "
+            "of the mean, extremes; maps and figures are of repeat 0")
     metrics["seconds"] = time.perf_counter() - t_start
     arrays = {"x_true": x_true, "spectra": spectra, "x_hat": x_hat, "x_std": x_std,
               "coverage": coverage, "scenes": scenes, "grid": grid}
@@ -248,7 +280,8 @@ def write_reconstructions(path, arrays, config_json):
         f.attrs["config"] = config_json
 
 
-def run(section, psnr_db_list, seed, figures_dir=None, results_dir=None, config_json="{}"):
+def run(section, psnr_db_list, seed, figures_dir=None, results_dir=None, config_json="{}",
+        realizations=1):
     """Sculpture experiment: returns a JSON-ready metrics dict, writes figures if asked.
 
     ``section``: a :class:`moonshine.config.Sculpture` or a mapping of its fields (missing
@@ -265,8 +298,10 @@ def run(section, psnr_db_list, seed, figures_dir=None, results_dir=None, config_
     directions that reach the camera, ``snr_db`` of the scene's own image).
     ``results_dir``: where ``reconstruction.h5`` goes, with ``config_json`` the
     experiment's canonical config (:func:`write_reconstructions`; None: not written).
+    ``realizations``: noise draws per (scene, level); the reconstruction entries are then
+    means over them, with ``spread`` and ``per_realization`` (the maps: the first draw's).
     """
-    metrics, arrays = evaluate(section, list(psnr_db_list), seed)
+    metrics, arrays = evaluate(section, list(psnr_db_list), seed, realizations)
     if results_dir is not None:
         write_reconstructions(Path(results_dir) / "reconstruction.h5", arrays, config_json)
     if figures_dir is not None:
@@ -289,16 +324,23 @@ def table(metrics):
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in spec:
         cells = [r["scene"], str(r["n_camera"]), f"{r['energy_first9']:.4f}",
-                 f"{r['effective_rank']}/{r['n_light']}", f"{r['condition_number']:.3g}",
+                 f"{r['effective_rank']}/{r['n_light']}",
+                 # at 1/eps the smallest singular value is rounding: no finite condition
+                 f"{r['condition_number']:.3g}" if r["condition_number"] < 1e15 else "singular",
                  f"{r['light_per_pixel']:.3g}"]
         for lv in levels:
             for p in priors:
-                v = [q["psnr_db"] for q in rec if (q["scene"], q["noise_psnr_db"],
-                                                   q["prior"]) == (r["scene"], lv, p)]
-                cells.append(f"{v[0]:.1f}" if v else "")
+                v = [q for q in rec if (q["scene"], q["noise_psnr_db"], q["prior"])
+                     == (r["scene"], lv, p)]
+                sem = v[0].get("spread", {}).get("psnr_db", {}).get("sem") if v else None
+                cells.append("" if not v else f"{v[0]['psnr_db']:.1f}"
+                             + (f" +- {sem:.1f}" if sem is not None else ""))
         lines.append("| " + " | ".join(cells) + " |")
+    k = metrics.get("realizations", 1)
     note = (f"\nNoise reference: {metrics['noise_reference']} (sigma = max(y_ref)/10^(psnr/20));"
-            " reconstruction PSNR in dB against the true lighting.\n")
+            " reconstruction PSNR in dB against the true lighting"
+            + (f", the mean over {k} noise draws +- its standard error" if k > 1 else "")
+            + ".\n")
     return "\n".join(lines) + "\n" + note
 
 
@@ -478,12 +520,16 @@ def maps_figure(metrics, arrays, path, prior="sparse"):
                 ax.imshow(grid.to_image(xh), **show)
                 r = [q for q in metrics["runs"] if (q.get("scene"), q.get("noise_psnr_db"),
                                                     q.get("prior")) == (name, lv, prior)][0]
-                ax.set_title(f"{name} @ {lv:g} dB: {r['psnr_db']:.1f} dB", fontsize=8)
+                psnr = r["per_realization"][0]["psnr_db"] if "per_realization" in r \
+                    else r["psnr_db"]  # the map shown is the first draw's
+                ax.set_title(f"{name}, {lv:g} dB noise: PSNR {psnr:.1f}", fontsize=8)
         for ax in axes[i]:
             ax.set_xticks([]), ax.set_yticks([])
     fig.colorbar(im, ax=axes, shrink=0.5, pad=0.02).set_label(
         "incident radiance (arbitrary units)", fontsize=8)
+    k = metrics.get("realizations", 1)
     fig.suptitle(f"lighting reconstructions ({prior} prior); columns: noise PSNR "
-                 f"(reference {metrics['noise_reference']})", fontsize=10)
+                 f"(reference {metrics['noise_reference']})"
+                 + (f"; the first of {k} noise draws" if k > 1 else ""), fontsize=10)
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)

@@ -47,9 +47,7 @@ def _target(exp):
 def ephemeris_stage(ctx, out):
     exp = ctx.exp
     epoch, seconds = time_offsets(exp)
-    ts = ephemeris.timescale()
-    t = ts.utc(epoch.year, epoch.month, epoch.day, epoch.hour, epoch.minute,
-               epoch.second + epoch.microsecond * 1e-6 + seconds)
+    t = ephemeris.utc_offsets(epoch, seconds)
     sites = exp.observers
     bar = ctx.progress("ephemeris", len(seconds) * len(sites), unit="times")
     states = ephemeris.body_states(t)
@@ -1063,6 +1061,28 @@ PLAN_ENTRIES = frozenset({"metrics.json", "figures", "plan.h5", "plan.md", "sche
 FIGURE_EXTRAS = frozenset({"sculpture_table.md"})
 
 
+def staged_report(report, ctx, out, tmp, name, skip=()):
+    """Run ``report`` (a report stage's function) into ``tmp / name`` and move its files
+    into ``tmp``, the result being built, figures named in ``skip`` left out; return its
+    metrics, for the caller to extend (the rim and exoplanet reports add to the generic
+    and planet ones)."""
+    import shutil
+    from dataclasses import replace
+
+    staging = tmp / name
+    report(replace(ctx, results_dir=staging), out)
+    for item in staging.iterdir():
+        if item.name == "figures":
+            for fig in item.iterdir():
+                if fig.name not in skip:
+                    fig.rename(tmp / "figures" / fig.name)
+        elif item.name != "metrics.json":
+            item.rename(tmp / item.name)
+    metrics = json.loads((staging / "metrics.json").read_text())
+    shutil.rmtree(staging)
+    return metrics
+
+
 def check_replaceable(folder, experiment, cache_dir=None, config=None, entries=RESULT_ENTRIES,
                       field="output.dir"):
     """Refuse to replace ``folder`` unless it is absent, empty or a results folder (its
@@ -1211,7 +1231,7 @@ def _remove(path):
 
 # --- sculpture ----------------------------------------------------------------------
 
-@stage("sculpture", "8", sections=("sculpture", "noise"))
+@stage("sculpture", "9", sections=("sculpture", "noise"))
 def sculpture_stage(ctx, out):
     """Sec. 2 / Fig. 1: transfer spectra and reconstructions of synthetic scenes."""
     from .sculpture_analysis import run as run_sculpture
@@ -1221,7 +1241,7 @@ def sculpture_stage(ctx, out):
     def build(tmp):
         metrics = run_sculpture(exp.sculpture, exp.noise.levels, exp.noise.seed,
                                 tmp / "figures" if exp.output.figures else None, tmp,
-                                exp.canonical_json())
+                                exp.canonical_json(), exp.noise.realizations)
         metrics.update(report_key=ctx.keys[ctx.name], **provenance(exp))
         metrics["seconds"] = {"sculpture": metrics["seconds"]}
         return metrics

@@ -113,11 +113,10 @@ def _exoplanet_stage(name, sections, blind_version="1"):
 
 def _instants(exp):
     from .config import time_offsets
-    from .ephemeris import timescale, utc_strings
+    from .ephemeris import utc_offsets, utc_strings
 
     epoch, seconds = time_offsets(exp)
-    t = timescale().utc(epoch.year, epoch.month, epoch.day, epoch.hour, epoch.minute,
-                        epoch.second + epoch.microsecond * 1e-6 + seconds)
+    t = utc_offsets(epoch, seconds)
     return np.atleast_1d(t.tt), np.atleast_1d(utc_strings(t)).astype("S20")
 
 
@@ -290,8 +289,6 @@ def _write_fit(out, fit, y_fit):
 def exo_report_stage(ctx, out):
     """The planet report, staged inside this one's folder, plus the orbit, the spin fit
     and (blind) the identifiability at the fitted spin: one atomic publish."""
-    import shutil
-    from dataclasses import replace
 
     from .identifiability import resolution_figure
 
@@ -301,19 +298,11 @@ def exo_report_stage(ctx, out):
     grid = exp.grid.build()
 
     def build(tmp):
-        staging = tmp / "planet"
-        base.run(replace(ctx, results_dir=staging), None)
         blind = "spin_fits" in rc.attrs
-        for item in staging.iterdir():
-            if item.name == "figures":
-                for fig in item.iterdir():
-                    # its prediction uses A at the true spin; light_curve_fit.png replaces it
-                    if not (blind and fig.name == "light_curve.png"):
-                        fig.rename(tmp / "figures" / fig.name)
-            elif item.name != "metrics.json":
-                item.rename(tmp / item.name)
-        metrics = json.loads((staging / "metrics.json").read_text())
-        shutil.rmtree(staging)
+        # A blind light_curve.png would predict with A at the true spin; light_curve_fit.png
+        # replaces it.
+        metrics = S.staged_report(base.run, ctx, None, tmp, "planet",
+                                  skip=("light_curve.png",) if blind else ())
         spin_true = json.loads(eph.attrs["spin"])
         metrics.update(orbit=json.loads(eph.attrs["orbit"]), spin_true=spin_true)
         ident = None

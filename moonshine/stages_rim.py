@@ -14,10 +14,8 @@ two-resolution panel (Fig. 3d-i) from finished results folders::
 """
 
 import json
-import shutil
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -219,17 +217,8 @@ def rim_report_stage(ctx, out):
     t_start = time.perf_counter()
 
     def build(tmp):
-        staging = tmp / "generic"
-        report_stage(replace(ctx, results_dir=staging), out)
-        for item in staging.iterdir():
-            if item.name == "figures":
-                for fig in item.iterdir():
-                    if fig.name not in _TIME_SERIES_FIGURES:
-                        fig.rename(tmp / "figures" / fig.name)
-            elif item.name != "metrics.json":
-                item.rename(tmp / item.name)
-        metrics = json.loads((staging / "metrics.json").read_text())
-        shutil.rmtree(staging)
+        metrics = S.staged_report(report_stage, ctx, out, tmp, "generic",
+                                  skip=_TIME_SERIES_FIGURES)
         _combine_realizations(ctx, metrics)
         tr = ctx.inputs["transfer"]
         metrics["rim"] = {**ctx.exp.target.sample_points.model_dump(),

@@ -450,6 +450,12 @@ def test_sculpture_section_refuses_unknown_fields():
     ({"coded": {"faces": 4}}, "sculpture.coded.faces: 4 must be one of 1, 2, 6"),
     ({"coded": {"max_zenith_deg": 90}}, "sculpture.coded.max_zenith_deg"),
     ({"coded": {"open_fraction": 0}}, "sculpture.coded.open_fraction"),
+    ({"coded": {"open_fraction": 0.0001}}, "sculpture.coded: open_fraction 0.0001 of the "
+     "mask's 676 cells opens none: no light reaches the receivers; give at least 0.0015"),
+    ({"grid": {"nside": 64}}, "sculpture.grid.nside: 64 must be <= 32"),
+    ({"complex": {"n_camera": 1_000_000, "supersample": 64}}, "sculpture: complex: "
+     "1,000,000 camera samples x 786,432 light directions (12 (grid.nside x "
+     "complex.supersample)^2) are 7.86e+11 rays, above 1e+08"),
     ({"coded": {"mask_height": float("inf")}}, "sculpture.coded.mask_height"),
     ({"coded": {"mask_height": 1e6}}, "sculpture.coded: the coded mask would be 3.46e+06 cells"),
     ({"complex": {"n_balls": -1}}, "sculpture.complex.n_balls"),
@@ -631,3 +637,16 @@ def test_a_matrix_free_solve_larger_than_the_machine_is_refused(monkeypatch):
                             "use a coarser grid"), message
     config.Experiment.model_validate({**GOOD, "grid": {"kind": "latlon", "n_lon": 360,
                                                        "n_lat": 180}})
+
+
+def test_cloud_and_star_defaults_are_the_physics_modules_own():
+    """The config's defaults are those of the modules that use them (written in config so
+    that reading a file does not import scipy): the cloud model's, and the Sun's radius."""
+    from moonshine import clouds, constants
+
+    c = config.Clouds()
+    assert (c.mean_cover, c.lifetime_days, c.albedo, c.length_km, c.softness) == (
+        clouds.MEAN_COVER, clouds.LIFETIME_DAYS, clouds.CLOUD_ALBEDO, clouds.LENGTH_KM,
+        clouds.SOFTNESS)
+    assert config.SUN_RADIUS_AU == pytest.approx(constants.SUN_RADIUS_KM / constants.AU_KM,
+                                                 rel=1e-12)

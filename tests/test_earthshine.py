@@ -412,11 +412,6 @@ def test_chunks_progress_dtype(month):
     A, kept, n = es.earthshine_matrix(sun, moon, obs, erot, mrot, grid, lat, lon, chunk=4,
                                       progress=calls.append)
     assert calls == [4, len(kept)]
-    parts = list(es.earthshine_chunks(sun, moon, obs, erot, mrot, grid, lat, lon, chunk=4))
-    assert [len(p[0]) for p in parts] == [4, len(kept) - 4]
-    np.testing.assert_array_equal(np.concatenate([p[0] for p in parts]), kept)
-    np.testing.assert_array_equal(np.concatenate([p[1] for p in parts]), A)
-    np.testing.assert_array_equal(np.concatenate([p[2] for p in parts]), n)
     A32 = es.earthshine_matrix(sun, moon, obs, erot, mrot, grid, lat, lon,
                                dtype=np.float32)[0]
     assert A32.dtype == np.float32

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from moonshine.grids import HealpixGrid, LatLonGrid
+from moonshine.grids import HealpixGrid, LatLonGrid, great_circle_rad
 
 
 def test_latlon_pixels_by_hand():
@@ -88,3 +88,15 @@ def test_supersampled_parents_contain_their_children():
     hf, hparent = h.supersampled(2)
     nearest = np.argmax(hf.normals @ h.normals.T, axis=1)
     assert np.array_equal(hparent, nearest)
+
+
+def test_great_circle_distances_closed_form():
+    grid = LatLonGrid(8, 4)
+    d = great_circle_rad(grid.normals, grid.normals)
+    # Neighbours along a latitude circle: cos d = sin^2 lat + cos^2 lat cos dlon.
+    lat, dlon = grid.lat_rad[0], 2 * np.pi / 8
+    assert np.isclose(d[0, 1], np.arccos(np.sin(lat) ** 2 + np.cos(lat) ** 2 * np.cos(dlon)))
+    # Antipodes: pixel (row r, col c) and (row n_lat-1-r, col c+4) are 180 degrees apart.
+    assert np.isclose(d[0, 3 * 8 + 4], np.pi)
+    np.testing.assert_allclose(np.diag(d), 0.0, atol=1e-12)
+

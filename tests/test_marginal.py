@@ -7,7 +7,7 @@ import pytest
 import scipy.linalg as sl
 from scipy.stats import multivariate_normal
 
-from moonshine.grids import LatLonGrid
+from moonshine.grids import LatLonGrid, great_circle_rad
 from moonshine.inference import (
     covariance_factor,
     exponential_covariance,
@@ -16,7 +16,6 @@ from moonshine.inference import (
     marginal_normal_equations,
 )
 from moonshine.inference.gaussian import EvidenceSpectrum, prior_precision, strength_scale
-from moonshine.inference.marginal import great_circle_distance
 
 
 def binned_problem(n_bins=4, rows=5, n_lon=4, n_lat=3, n_bands=2, seed=0):
@@ -33,21 +32,10 @@ def binned_problem(n_bins=4, rows=5, n_lon=4, n_lat=3, n_bands=2, seed=0):
     return grid, A, y, bins, Sigma_t, eta
 
 
-def test_great_circle_distances_closed_form():
-    grid = LatLonGrid(8, 4)
-    d = great_circle_distance(grid)
-    # Neighbours along a latitude circle: cos d = sin^2 lat + cos^2 lat cos dlon.
-    lat, dlon = grid.lat_rad[0], 2 * np.pi / 8
-    assert np.isclose(d[0, 1], np.arccos(np.sin(lat) ** 2 + np.cos(lat) ** 2 * np.cos(dlon)))
-    # Antipodes: pixel (row r, col c) and (row n_lat-1-r, col c+4) are 180 degrees apart.
-    assert np.isclose(d[0, 3 * 8 + 4], np.pi)
-    np.testing.assert_allclose(np.diag(d), 0.0, atol=1e-12)
-
-
 def test_exponential_covariance_values():
     grid = LatLonGrid(8, 4)
     S = exponential_covariance(grid, 0.3, 10.0)
-    d = great_circle_distance(grid)
+    d = great_circle_rad(grid.normals, grid.normals)
     assert np.isclose(S[5, 5], 0.09)
     assert np.isclose(S[0, 1], 0.09 * np.exp(-np.degrees(d[0, 1]) / 10.0))
     assert np.linalg.eigvalsh(S).min() > 0  # positive definite on the sphere

@@ -116,6 +116,28 @@ def test_ssim_of_a_healpix_map_sees_its_structure():
     assert abs(ssim(rng.permutation(x), x, grid)) < 0.3
 
 
+@pytest.mark.parametrize("nside", [1, 2, 4, 8, 16])
+def test_ssim_of_a_healpix_map_sees_every_pixel(nside):
+    """Noise on any one pixel lowers the SSIM (on a 4 nside x 2 nside image, the 2 nside
+    rows missed half the 4 nside - 1 rings: noise on those pixels scored 1.0); a map equal
+    to the truth but on the masked-out pixels scores 1 over the mask."""
+    grid = HealpixGrid(nside)
+    n = grid.normals
+    x = 0.5 + 0.25 * n[:, 2] + 0.2 * n[:, 0]
+    rng = np.random.default_rng(nside)
+    pick = rng.choice(grid.n_pix, size=min(grid.n_pix, 24), replace=False)
+    for p in pick:
+        y = x.copy()
+        y[p] += 0.3
+        assert ssim(y, x, grid) < 1.0 - 1e-6, p
+    mask = np.ones(grid.n_pix, bool)
+    mask[pick[0]] = False
+    y = x.copy()
+    y[pick[0]] += 0.3
+    assert ssim(y, x, grid, mask) < 1.0  # windows span the masked pixel's neighbours
+    assert ssim(x, x, grid, mask) == pytest.approx(1.0)
+
+
 def test_longitude_and_coverage_masks():
     grid = LatLonGrid(4, 2)  # centres at -135, -45, 45, 135 E
     west = longitude_mask(grid, -180, 0)

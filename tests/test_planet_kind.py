@@ -510,7 +510,7 @@ def test_realizations_need_a_simulation(tmp_path):
     cfg = yaml.safe_load(path.read_text())
     cfg.update(kind="earthshine", target={"body": "moon"}, scene={"body": "earth"})
     cfg.pop("observations")
-    with pytest.raises(ValueError, match="realizations > 1 is for kinds rim and planet"):
+    with pytest.raises(ValueError, match="realizations > 1 is for kinds rim, planet and sculpture"):
         Experiment.model_validate(cfg)
 
 

@@ -214,14 +214,18 @@ def test_run_small(tmp_path):
 
 @pytest.mark.slow
 def test_acceptance_defaults():
-    """Defaults: occluders beat the sphere at equal noise; coded beats pinholes at low SNR."""
-    m = sa.run({}, [20.0, 40.0, 60.0, 80.0], seed=1)
+    """Defaults, the mean of 8 noise draws (one draw of the 20 dB pinhole scatters by
+    2 dB: the single draw of seed 1 had put coded 8 dB above it, 11 of 20 seeds under
+    5): occluders beat the sphere at equal noise; coded beats pinholes at low SNR
+    (measured +5.3 +- 0.8 dB at 20 dB, +7.9 at 40 dB)."""
+    m = sa.run({}, [20.0, 40.0, 60.0, 80.0], seed=1, realizations=8)
     psnr = {(r["scene"], r["noise_psnr_db"], r["prior"]): r["psnr_db"]
             for r in m["runs"] if "noise_psnr_db" in r}
+    assert all(r["realizations"] == 8 for r in m["runs"] if "noise_psnr_db" in r)
     best = {k[:2]: max(psnr[k[:2] + (p,)] for p in ("gaussian", "sparse")) for k in psnr}
     for lv in (40.0, 60.0, 80.0):
         assert best["coded", lv] > best["sphere", lv] + 5
     for lv in (60.0, 80.0):
         assert best["pinhole", lv] > best["sphere", lv] + 10
     for lv in (20.0, 40.0):
-        assert best["coded", lv] > best["pinhole", lv] + 5
+        assert best["coded", lv] > best["pinhole", lv] + 3

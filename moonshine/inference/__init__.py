@@ -24,7 +24,7 @@ from .marginal import (
     whiten_bin,
 )
 from .priors import gaussian_precision, irls_weights, sparse_penalty
-from .sparse import SparseMAP, sparse_map, sparse_objective
+from .sparse import SparseMAP, sparse_map
 
 __all__ = [
     "GaussianPosterior",
@@ -41,7 +41,6 @@ __all__ = [
     "persistent_normal_equations",
     "row_chunks",
     "sparse_map",
-    "sparse_objective",
     "sparse_penalty",
     "whiten_bin",
 ]

@@ -192,6 +192,13 @@ def prior_precision(Q, ridge=DEFAULT_RIDGE):
     return Qd, r
 
 
+def sparse_prior_precision(Q, ridge=DEFAULT_RIDGE):
+    """Sparse (CSR) ``Q' = Q + r I`` with ``r`` of :func:`ridge_of`; ``(Q', r)``."""
+    Q = sp.csr_matrix(Q, dtype=float)
+    r = ridge_of(Q, ridge)
+    return (Q + r * sp.identity(Q.shape[0], format="csr")).tocsr(), r
+
+
 def strength_scale(ne, Q):
     """``trace(AtA) / trace(Q)``: converts a dimensionless strength to ``alpha``."""
     tq = float(Q.diagonal().sum())
@@ -262,8 +269,7 @@ class GaussianPosterior:
 def seen_prior(ne, Q, ridge=DEFAULT_RIDGE):
     """``Q' = Q + r I`` (sparse, ``r`` of :func:`ridge_of`) eliminated to the pixels the
     data see (:mod:`.unseen`): ``(Elimination, r)``."""
-    r = ridge_of(Q, ridge)
-    Qp = sp.csr_matrix(Q) + r * sp.identity(Q.shape[0], format="csr")
+    Qp, r = sparse_prior_precision(Q, ridge)
     return Elimination(Qp, unseen_pixels(ne.AtA)), r
 
 

@@ -38,18 +38,8 @@ from functools import partial
 import numpy as np
 import scipy.linalg as sl
 
+from ..grids import great_circle_rad
 from .gaussian import _as_bands, _GramAccumulator
-
-
-def great_circle_distance(grid):
-    """Angular distance between all pixel centres, radians, ``(n_pix, n_pix)`` (haversine)."""
-    lat, lon = grid.lat_rad, grid.lon_rad
-    dlat = lat[:, None] - lat[None, :]
-    dlon = lon[:, None] - lon[None, :]
-    h = np.sin(0.5 * dlat) ** 2 + np.cos(lat)[:, None] * np.cos(lat)[None, :] * np.sin(
-        0.5 * dlon
-    ) ** 2
-    return 2.0 * np.arcsin(np.sqrt(np.clip(h, 0.0, 1.0)))
 
 
 def exponential_covariance(grid, sigma_t, length_deg):
@@ -59,7 +49,7 @@ def exponential_covariance(grid, sigma_t, length_deg):
     exponential of geodesic distance is positive definite on the sphere
     (Gneiting 2013, Bernoulli 19, Table 1).
     """
-    d = great_circle_distance(grid)
+    d = great_circle_rad(grid.normals, grid.normals)
     return sigma_t**2 * np.exp(-d / np.radians(length_deg))
 
 

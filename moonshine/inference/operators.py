@@ -85,6 +85,7 @@ from .gaussian import (
     NormalEquations,
     _as_bands,
     ridge_of,
+    sparse_prior_precision,
     strength_scale,
 )
 from .marginal import bin_factor
@@ -739,13 +740,6 @@ class CGGaussianPosterior(GaussianPosterior):
     kappa: float = float("nan")
 
 
-def _ridged(Q, ridge):
-    """Sparse ``Q' = Q + r I`` with ``r`` of :func:`.gaussian.ridge_of`; ``(Q', r)``."""
-    Q = sp.csr_matrix(Q, dtype=float)
-    r = ridge_of(Q, ridge)
-    return (Q + r * sp.eye(Q.shape[0], format="csr")).tocsr(), r
-
-
 #: Smallest strength of the matrix-free Gaussian solve (fixed, or the low end of the
 #: evidence search; the dense path's grid reaches 1e-8).  Below it the Woodbury form of
 #: the preconditioner loses its positive definiteness to rounding (alpha Q' tiny beside
@@ -771,7 +765,7 @@ def gaussian_posterior_cg(ne, Q, strength="auto", *, ridge=DEFAULT_RIDGE, std=Tr
     """
     H = ne.AtA
     n, nb = ne.n_pix, ne.n_bands
-    Qp, r = _ridged(Q, ridge)
+    Qp, r = sparse_prior_precision(Q, ridge)
     scale = strength_scale(ne, Q)
     U, lam = H.nystrom(rank, seed)
     auto = isinstance(strength, str)

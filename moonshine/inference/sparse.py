@@ -90,16 +90,6 @@ class SparseMAP:
     gaussian: GaussianPosterior | None = None
 
 
-def sparse_objective(ne, D, w, x, beta, p=DEFAULT_EXPONENT, eps=0.0, r=0.0):
-    """``J_b(x)`` of the module docstring for maps ``x`` (n_bands, n_pix); ``eps`` per band."""
-    x = np.atleast_2d(x)
-    eps = np.broadcast_to(np.asarray(eps, float), (x.shape[0],))
-    beta = np.broadcast_to(np.asarray(beta, float), (x.shape[0],))
-    z = (D @ x.T).T
-    prior = np.array([sparse_penalty(z[b], w, p, eps[b]) for b in range(x.shape[0])])
-    return 0.5 * ne.chi2(x) + beta * (prior + r * np.sum(x * x, axis=1))
-
-
 def matched_strength(D, w, x_gauss, alpha, p=DEFAULT_EXPONENT, eps=0.0):
     """Absolute ``beta`` whose first IRLS system matches a Gaussian prior ``alpha`` at ``x_gauss``.
 

@@ -540,27 +540,6 @@ class _Plan:
                            EARTH_RADIUS_KM, MOON_RADIUS_KM, *self.hapke, out)
 
 
-def earthshine_chunks(sun_km, moon_km, observer_km, earth_rot, moon_rot, grid,
-                      points_lat_deg, points_lon_deg, hapke_params=None, supersample=1,
-                      dtype=np.float64, chunk=1024):
-    """Rows of the earthshine transfer matrix, ``chunk`` usable times at a time.
-
-    Same arguments as :func:`earthshine_matrix`.  Yields ``(time_index, rows,
-    n_points)``: indices into the input times ``(n,)``, rows of ``A`` ``(n, n_pix)`` in
-    ``dtype``, and the number of usable points averaged in each row ``(n,)``; times
-    with no usable point are skipped.  Memory is bounded by ``chunk`` rows, for
-    streaming ``A`` into a chunked HDF5 dataset; :func:`usable_times` gives the total
-    number of rows beforehand.
-    """
-    plan = _Plan(sun_km, moon_km, observer_km, earth_rot, moon_rot, grid, points_lat_deg,
-                 points_lon_deg, hapke_params, supersample)
-    chunk = max(1, int(chunk))
-    for start in range(0, len(plan.kept), chunk):
-        t = plan.kept[start:start + chunk]
-        rows = plan.rows(t, np.zeros((len(t), plan.n_pix)))
-        yield t, rows.astype(dtype, copy=False), plan.n_use[t]
-
-
 def usable_times(sun_km, moon_km, observer_km, moon_rot, points_lat_deg, points_lon_deg):
     """``(kept, n_points)``: input times with >= 1 usable lunar point, and their counts."""
     geo = lunar_point_geometry(sun_km, moon_km, observer_km, moon_rot,
