@@ -11,7 +11,7 @@ from scipy.ndimage import gaussian_filter
 
 DEFAULT_COVERAGE_THRESHOLD = 1e-3
 #: That rule in words (``metrics.json``'s ``coverage_threshold``).
-COVERAGE_RULE = f"coverage > {DEFAULT_COVERAGE_THRESHOLD:g} of its maximum"
+COVERAGE_RULE = "coverage > 1e-3 of its maximum"  # DEFAULT_COVERAGE_THRESHOLD (a test ties them)
 
 
 def coverage_mask(coverage, threshold=DEFAULT_COVERAGE_THRESHOLD):

@@ -215,3 +215,9 @@ def test_summarize_realizations_means_and_spread():
         1.0, 6.0, 3)
     single, sp1 = summarize_realizations(per[:1])
     assert single["psnr_db"] == 1.0 and sp1["psnr_db"]["std"] == 0.0
+
+
+def test_coverage_rule_states_the_threshold():
+    from moonshine.metrics import COVERAGE_RULE, DEFAULT_COVERAGE_THRESHOLD
+
+    assert float(COVERAGE_RULE.split()[2]) == DEFAULT_COVERAGE_THRESHOLD
