@@ -502,7 +502,7 @@ def maps_figure(metrics, arrays, path, prior="sparse"):
     names = list(arrays["scenes"])
     vmax = float(x_true.max())
     fig, axes = plt.subplots(len(names), len(levels) + 1, squeeze=False,
-                             figsize=(2.6 * (len(levels) + 1), 1.5 * len(names) + 0.6))
+                             figsize=(2.6 * (len(levels) + 1), 1.75 * len(names) + 0.6))
     show = dict(extent=grid.extent_deg, vmin=0, vmax=vmax, cmap="inferno", origin="upper")
     for i, name in enumerate(names):
         ax = axes[i, 0]
@@ -522,7 +522,7 @@ def maps_figure(metrics, arrays, path, prior="sparse"):
                                                     q.get("prior")) == (name, lv, prior)][0]
                 psnr = r["per_realization"][0]["psnr_db"] if "per_realization" in r \
                     else r["psnr_db"]  # the map shown is the first draw's
-                ax.set_title(f"{name}, {lv:g} dB noise: PSNR {psnr:.1f}", fontsize=8)
+                ax.set_title(f"{name}, {lv:g} dB noise\nPSNR {psnr:.1f} dB", fontsize=8)
         for ax in axes[i]:
             ax.set_xticks([]), ax.set_yticks([])
     fig.colorbar(im, ax=axes, shrink=0.5, pad=0.02).set_label(
