@@ -33,6 +33,7 @@ from moonshine.grids import coarsen, make_grid, unit_vectors
 from moonshine.inference import accumulate, gaussian_posterior, gaussian_precision, row_chunks
 from moonshine.inference import sparse_map as _sparse_map
 from moonshine.metrics import pearson_r, psnr_db, ssim, summarize_realizations
+from moonshine.transport import SCULPTURE_SCENES
 from moonshine.transport import sculpture as sc
 
 #: Scores whose spread over noise realizations is reported.
@@ -188,7 +189,10 @@ def evaluate(section, psnr_db_list, seed, realizations=1):
     x_hat, x_std = {}, {}
     # Light each direction sends into the camera (column sums of A): zero is never seen.
     coverage = {name: np.abs(np.asarray(scene.A)).sum(axis=0) for name, scene in scenes.items()}
-    for k, name in enumerate(scenes):
+    for name in scenes:
+        # The scene's place in SCULPTURE_SCENES, not in the config's list: leaving a scene
+        # out does not redraw the others' noise.
+        k = SCULPTURE_SCENES.index(name)
         for m, level in enumerate(psnr_db_list):
             sigma = peak[name] / 10 ** (float(level) / 20)
             per, said = {}, {}  # prior -> one entry per repeat; warning -> repeats
@@ -251,7 +255,8 @@ def evaluate(section, psnr_db_list, seed, realizations=1):
     if realizations > 1:
         metrics["realizations"] = realizations
         metrics["realization_rule"] = (
-            "repeat j >= 1 draws the noise of scene k at level m from "
+            "repeat j >= 1 draws the noise of scene k (its place in sphere, pinhole, coded, "
+            "complex) at level m from "
             "default_rng([noise.seed, k, m, j]), repeat 0 from default_rng([noise.seed, k, "
             "m]); metrics are means over the repeats, spread: sample std, standard error "
             "of the mean, extremes; maps and figures are of repeat 0")

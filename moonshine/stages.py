@@ -1231,7 +1231,7 @@ def _remove(path):
 
 # --- sculpture ----------------------------------------------------------------------
 
-@stage("sculpture", "9", sections=("sculpture", "noise"))
+@stage("sculpture", "10", sections=("sculpture", "noise"))
 def sculpture_stage(ctx, out):
     """Sec. 2 / Fig. 1: transfer spectra and reconstructions of synthetic scenes."""
     from .sculpture_analysis import run as run_sculpture

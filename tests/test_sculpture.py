@@ -229,3 +229,15 @@ def test_acceptance_defaults():
         assert best["pinhole", lv] > best["sphere", lv] + 10
     for lv in (20.0, 40.0):
         assert best["coded", lv] > best["pinhole", lv] + 3
+
+
+def test_leaving_a_scene_out_keeps_the_others_noise():
+    """The noise of a scene is drawn from its place among all scenes, not in the config's
+    list: the pinhole scores the same alone and after the sphere (one noise reference,
+    the sphere's image, in both)."""
+    def pinhole(scenes):
+        m = sa.run({**SMALL, "scenes": scenes, "priors": ["gaussian"]}, [30.0], seed=3)
+        return [r["psnr_db"] for r in m["runs"] if r.get("scene") == "pinhole"
+                and "noise_psnr_db" in r]
+
+    assert pinhole(["sphere", "pinhole"]) == pinhole(["pinhole"])
