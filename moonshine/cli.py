@@ -163,7 +163,9 @@ def _run(config, cache_dir, until, force, quiet, verbose, scheduler="local", com
         _exit_interrupted(silence=scheduler.startswith("dask") and not verbose)
     final = records[-1] if records else None
     if final and str(final["path"]).endswith("metrics.json") and not quiet:
-        click.echo(_result_summary(final["path"]))
+        from .tables import result_summary
+
+        click.echo(result_summary(final["path"]))
     return records
 
 
@@ -185,55 +187,6 @@ def _exit_interrupted(silence=False):
     if silence:
         _silence_stderr()
     sys.exit(130)
-
-
-def _result_summary(path):
-    """The headline of a finished experiment, from its metrics.json."""
-    import json
-    from pathlib import Path
-
-    def num(v, fmt):  # a score is null where it is undefined (e.g. a constant map)
-        return "undefined" if v is None else format(v, fmt)
-
-    m = json.loads(Path(path).read_text())
-    head = f"{Path(path).parent}: "
-    if "psnr_db" in m and "pearson_r" in m:
-        head += f"PSNR {num(m['psnr_db'], '.2f')} dB, r = {num(m['pearson_r'], '.3f')}"
-        head += _band_means(m, Path(path).parent / "reconstruction.h5")
-        if "n_pixels_scored" in m:
-            # means over realizations may be fractional
-            head += (f" over the {m['n_pixels_scored']:g} pixels scored ({m['n_pixels_seen']:g} "
-                     f"of {m['n_pixels']} seen)")
-        if "uniform_fit" in m:
-            head += (" (a uniform map fitted to the data: "
-                     f"{num(m['uniform_fit']['psnr_db'], '.2f')} dB)")
-    if "headline_run" in m:
-        head += f" for {m['headline_run']}"
-    n_suspect = m.get("photometry", {}).get("n_suspect")
-    if n_suspect:
-        head += f"; {n_suspect} suspect measurement(s) in photometry.suspect_rows"
-    runs = len(m.get("runs", []))
-    figures = Path(path).parent / "figures"
-    return head + (f"; {runs} runs in metrics.json" if runs else "") + (
-        f"; figures in {figures}" if figures.is_dir() else "")
-
-
-def _band_means(metrics, h5_path):
-    """`` (r the mean of N bands', a to b)`` for a result of several bands; else ``''``.
-    The bands are those of ``reconstruction.h5``; the per-band r, ``metrics['bands']``."""
-    import h5py
-
-    try:
-        with h5py.File(h5_path, "r") as f:
-            n = len(f.attrs["bands"])
-    except (OSError, KeyError):
-        return ""
-    if n < 2:
-        return ""
-    per_band = metrics.get("bands") if isinstance(metrics.get("bands"), dict) else {}
-    r = [b["pearson_r"] for b in per_band.values()
-         if isinstance(b, dict) and b.get("pearson_r") is not None]
-    return f" (r the mean of {n} bands'" + (f", {min(r):.3f} to {max(r):.3f})" if r else ")")
 
 
 def _cache_dir(ctx, param, value):

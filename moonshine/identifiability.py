@@ -201,4 +201,4 @@ def resolution_figure(path, grid, res, title=""):
             axes[1].contour(xs, ys, img, levels=[0.5], colors=[colours(i % 10)],
                             linewidths=1)
     axes[1].set_xlim(-180, 180)
-    return plots._save(fig, path)
+    return plots.save(fig, path)

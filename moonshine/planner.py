@@ -518,7 +518,7 @@ def _figures(folder, grid, x_true, maps, runs, design, utc, unit, res):
         plots.map_panel(ax, grid, std, f"{name}: {len(rows)} obs., mean posterior std "
                         f"{by[name]['mean_posterior_std']:.3g}", cmap="viridis", vmin=0,
                         vmax=vmax, label="albedo")
-    plots._save(fig, folder / "posterior_std.png")
+    plots.save(fig, folder / "posterior_std.png")
     vt = float(np.percentile(x_true, 99.5)) or 1.0
     fig, axes = plt.subplots(1, len(maps) + 1, figsize=(4.6 * (len(maps) + 1), 2.7),
                              constrained_layout=True, squeeze=False)
@@ -526,7 +526,7 @@ def _figures(folder, grid, x_true, maps, runs, design, utc, unit, res):
     for ax, (name, (_, mean, _)) in zip(axes[0, 1:], maps.items(), strict=True):
         plots.map_panel(ax, grid, mean, f"{name}: PSNR {by[name]['psnr_db']:.1f} dB, "
                         f"r {by[name]['pearson_r']:.2f}", vmin=0, vmax=vt)
-    plots._save(fig, folder / "reconstructions.png")
+    plots.save(fig, folder / "reconstructions.png")
     # Schedule on the calendar, and the greedy trace against the comparison sets.
     t_all = np.array([np.datetime64(u[:-1]) for u in utc])
     fig, (a0, a1) = plt.subplots(1, 2, figsize=(15, 3.4), constrained_layout=True)
@@ -553,5 +553,5 @@ def _figures(folder, grid, x_true, maps, runs, design, utc, unit, res):
     a1.set_title(f"posterior uncertainty: greedy ({design.criterion}-optimal) vs random "
                  "and uniform", fontsize=9)
     a1.legend(fontsize=7)
-    plots._save(fig, folder / "schedule.png")
+    plots.save(fig, folder / "schedule.png")
     resolution_figure(folder / "resolution.png", grid, res, title="planned: ")

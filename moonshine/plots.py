@@ -62,13 +62,13 @@ def clipped_note(x, vmin, vmax):
     return f" (values {lo:.3g} to {hi:.3g}, clipped)" if lo < vmin or hi > vmax else ""
 
 
-def _save(fig, path):
+def save(fig, path):
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
     return path
 
 
-def _metric_text(m):
+def metric_text(m):
     return f"PSNR {m['psnr_db']:.1f} dB, r = {m['pearson_r']:.3f}, SSIM {m['ssim']:.3f}"
 
 
@@ -83,7 +83,7 @@ def maps_figure(path, grid, x_true, x_hat, x_std, coverage, metrics, band="gray"
     vmax = float(np.nanpercentile(x_true, 99.5)) or 1.0
     fig, axes = plt.subplots(2, 3, figsize=(15, 6.4), constrained_layout=True)
     map_panel(axes[0, 0], grid, x_true, f"truth ({band})", vmin=vmin, vmax=vmax, label="albedo")
-    map_panel(axes[0, 1], grid, x_hat, f"reconstruction ({band}): {_metric_text(metrics)}",
+    map_panel(axes[0, 1], grid, x_hat, f"reconstruction ({band}): {metric_text(metrics)}",
               vmin=vmin, vmax=vmax, label="albedo")
     err = np.abs(x_hat - x_true)
     mean_err = np.mean(err[scored] if scored is not None else err)
@@ -108,14 +108,14 @@ def maps_figure(path, grid, x_true, x_hat, x_std, coverage, metrics, band="gray"
         axes[1, 2].axis("off")
     if note:
         fig.suptitle(note, fontsize=10)
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def single_map(path, grid, values, title, cmap="gray", vmin=None, vmax=None, label=None,
                mask=None):
     fig, ax = plt.subplots(figsize=(7.5, 3.6), constrained_layout=True)
     map_panel(ax, grid, values, title, cmap=cmap, vmin=vmin, vmax=vmax, label=label, mask=mask)
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def rgb_figure(path, grid, x_true, x_hat, metrics, note=""):
@@ -124,7 +124,7 @@ def rgb_figure(path, grid, x_true, x_hat, metrics, note=""):
     scale = float(np.percentile(x_true, 99.5)) or 1.0
     fig, axes = plt.subplots(1, 2, figsize=(14, 3.8), constrained_layout=True)
     for ax, x, title in ((axes[0], x_true, "truth (RGB)"),
-                         (axes[1], x_hat, f"reconstruction (RGB): {_metric_text(metrics)}")):
+                         (axes[1], x_hat, f"reconstruction (RGB): {metric_text(metrics)}")):
         title += clipped_note(x / scale, 0.0, 1.0).replace("values", "relative values")
         img = np.clip(np.moveaxis(_image(grid, x), 0, -1) / scale, 0, 1)
         ax.imshow(img, extent=grid.extent_deg, origin="upper", aspect="auto",
@@ -132,7 +132,7 @@ def rgb_figure(path, grid, x_true, x_hat, metrics, note=""):
         degree_axes(ax, title)
     if note:
         fig.suptitle(note, fontsize=10)
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def _dates(utc):
@@ -170,7 +170,7 @@ def light_curve_figure(path, utc, y, y_pred, sigma, unit="W m$^{-2}$ sr$^{-1}$",
     a0.set_title(f"{title or 'light curve'}: {len(t)} observations, residual rms {rms:.2f} "
                  f"{sigma_name}", fontsize=9)
     fig.autofmt_xdate()
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def visibility_figure(path, grid, x_true, rows, labels, title=""):
@@ -195,7 +195,7 @@ def visibility_figure(path, grid, x_true, rows, labels, title=""):
         cb.set_label("relative weight", fontsize=8)
     if title:
         fig.suptitle(title, fontsize=10)
-    return _save(fig, path)
+    return save(fig, path)
 
 
 def clouds_figure(path, grid, cover_bins, x_mean, x_variants, runs, variants,
@@ -222,4 +222,4 @@ def clouds_figure(path, grid, cover_bins, x_mean, x_variants, runs, variants,
         map_panel(ax, grid, x, f"{titles[name]}\nPSNR {m['psnr_db']:.1f} dB, "
                   f"r = {m['pearson_r']:.3f}{clipped_note(x, 0, vmax)}", vmin=0, vmax=vmax,
                   label="albedo")
-    return _save(fig, path)
+    return save(fig, path)

@@ -763,7 +763,7 @@ def write_figures(fig_dir, exp, grid, tr, eph, ob, x_true, x_hat, x_std, met, sc
         plots.single_map(fig_dir / f"truth{sfx}.png", grid, x_true[b], f"truth ({band})",
                          vmin=0, vmax=vmax, label="albedo")
         plots.single_map(fig_dir / f"reconstruction{sfx}.png", grid, x_hat[b],
-                         f"reconstruction ({band}): {plots._metric_text(per_band)}",
+                         f"reconstruction ({band}): {plots.metric_text(per_band)}",
                          vmin=0, vmax=vmax, label="albedo")
         plots.single_map(fig_dir / f"error{sfx}.png", grid, np.abs(x_hat[b] - x_true[b]),
                          f"absolute error ({band})", cmap="magma", vmin=0, label="albedo")

@@ -387,7 +387,7 @@ def _orbit_figure(path, eph, tr):
         ax.set_xlabel("days from the first instant", fontsize=8)
         ax.set_title(title, fontsize=9)
         ax.tick_params(labelsize=7)
-    plots._save(fig, path)
+    plots.save(fig, path)
 
 
 def _spin_figure(path, rc, fit, truth):
@@ -447,7 +447,7 @@ def _spin_figure(path, rc, fit, truth):
     axes[2].legend(fontsize=7)
     fig.colorbar(im, ax=axes[2], fraction=0.046, pad=0.02).set_label("log evidence - max",
                                                                       fontsize=8)
-    plots._save(fig, path)
+    plots.save(fig, path)
 
 
 def _fit_light_curve(path, eph, tr, ob, rc):
@@ -472,4 +472,4 @@ def _fit_light_curve(path, eph, tr, ob, rc):
     a1.plot(d, res, ".", ms=1.5, color="tab:blue")
     a1.set_ylabel("residual / sigma", fontsize=8)
     a1.set_xlabel("days from the first instant", fontsize=8)
-    plots._save(fig, path)
+    plots.save(fig, path)

@@ -869,7 +869,7 @@ def _figures(folder, exp, grid, eph, tr, ob, x_true, x_hat_r, x_std_r, runs, res
                         + (f"\nmean +- one draw's std over {k} draws; map: draw 0" if k > 1
                            else f", SSIM {m['ssim']:.2f}"),
                         vmin=vmin, vmax=vmax, label="albedo")
-    plots._save(fig, folder / "runs.png")
+    plots.save(fig, folder / "runs.png")
     # Longitude profiles (latitudes -30..30) of the truth and each run.
     fig, ax = plt.subplots(figsize=(8, 3.4), constrained_layout=True)
     lon, p_true = longitude_profile(x_true[main], grid)
@@ -882,7 +882,7 @@ def _figures(folder, exp, grid, eph, tr, ob, x_true, x_hat_r, x_std_r, runs, res
     ax.set_ylabel(f"mean albedo, lat {PROFILE_LAT_DEG[0]:g}..{PROFILE_LAT_DEG[1]:g}", fontsize=8)
     ax.set_title(f"longitude profiles ({band})", fontsize=9)
     ax.legend(fontsize=7)
-    plots._save(fig, folder / "longitude_profiles.png")
+    plots.save(fig, folder / "longitude_profiles.png")
     # Per-run full panels for the main band.
     for r, (_, _, d) in enumerate(runs):
         cov, _, seen, _ = cover[r]
@@ -916,14 +916,14 @@ def _figures(folder, exp, grid, eph, tr, ob, x_true, x_hat_r, x_std_r, runs, res
     k = results[0].get("realizations", 1)
     fig.suptitle(f"{exp.name}, {labels[0]}" + (f": draw 0 of {k}" if k > 1 else ""),
                  fontsize=10)
-    plots._save(fig, folder / "contribution.png")
+    plots.save(fig, folder / "contribution.png")
     # Sub-observer points of the first run's observations over the truth.
     fig, ax = plt.subplots(figsize=(7.5, 3.6), constrained_layout=True)
     plots.map_panel(ax, grid, x_true[main], f"sub-observer points of {labels[0]} "
                     f"({len(rows)} observations)", vmin=vmin, vmax=vmax, label="albedo")
     lon_o = (tr["sub_observer_lon_deg"][:][rows] + 180.0) % 360.0 - 180.0
     ax.plot(lon_o, tr["sub_observer_lat_deg"][:][rows], ".", ms=3, color="tab:red")
-    plots._save(fig, folder / "sub_observer_points.png")
+    plots.save(fig, folder / "sub_observer_points.png")
     # Light curve of the first run, main band.
     s, k, _ = runs[0]
     y, sig = run_data(ob, s, k, rows)
@@ -957,7 +957,7 @@ def _band_figures(folder, grid, bands, x_true, x_hat, res):
             title = band if what == "truth" else (f"{band}: r {m['pearson_r']:.2f}, profile r "
                                                   f"{m['lon_profile_r']:.2f}")
             plots.map_panel(ax, grid, x[b], title, vmin=vmin, vmax=vmax, label="albedo")
-        plots._save(fig, folder / f"bands_{what}.png")
+        plots.save(fig, folder / f"bands_{what}.png")
     if {"730nm", "V", "B"} <= set(bands):
         order = [bands.index(b) for b in ("730nm", "V", "B")]
         scale = max(float(np.percentile(x_true[i], 99.5)) for i in order) or 1.0
@@ -969,4 +969,4 @@ def _band_figures(folder, grid, bands, x_true, x_hat, res):
             plots.degree_axes(ax, f"{title}: false colour (730 nm, V, B) as (R, G, B), one "
                               "common scale" + plots.clipped_note(x[order] / scale, 0.0, 1.0)
                               .replace("values", "relative values"))
-        plots._save(fig, folder / "false_colour.png")
+        plots.save(fig, folder / "false_colour.png")

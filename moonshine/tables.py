@@ -1,4 +1,5 @@
-"""Markdown tables of finished experiments, from their ``results/<name>/metrics.json``."""
+"""Markdown tables and one-line headlines of finished experiments, from their
+``results/<name>/metrics.json``."""
 
 import json
 from pathlib import Path
@@ -131,3 +132,51 @@ def runs_table(results_dir, keys=("variant", "sampling", "n", "noise_psnr_db", "
     for r in runs:
         lines.append("| " + " | ".join(_cell(r, k, path) for k in present) + " |")
     return "\n".join(lines) + "\n"
+
+
+def result_summary(path):
+    """The one-line headline of a finished experiment (``moonshine run``'s last line),
+    from its ``metrics.json`` at ``path``."""
+
+    def num(v, fmt):  # a score is null where it is undefined (e.g. a constant map)
+        return "undefined" if v is None else format(v, fmt)
+
+    m = json.loads(Path(path).read_text())
+    head = f"{Path(path).parent}: "
+    if "psnr_db" in m and "pearson_r" in m:
+        head += f"PSNR {num(m['psnr_db'], '.2f')} dB, r = {num(m['pearson_r'], '.3f')}"
+        head += _band_means(m, Path(path).parent / "reconstruction.h5")
+        if "n_pixels_scored" in m:
+            # means over realizations may be fractional
+            head += (f" over the {m['n_pixels_scored']:g} pixels scored ({m['n_pixels_seen']:g} "
+                     f"of {m['n_pixels']} seen)")
+        if "uniform_fit" in m:
+            head += (" (a uniform map fitted to the data: "
+                     f"{num(m['uniform_fit']['psnr_db'], '.2f')} dB)")
+    if "headline_run" in m:
+        head += f" for {m['headline_run']}"
+    n_suspect = m.get("photometry", {}).get("n_suspect")
+    if n_suspect:
+        head += f"; {n_suspect} suspect measurement(s) in photometry.suspect_rows"
+    runs = len(m.get("runs", []))
+    figures = Path(path).parent / "figures"
+    return head + (f"; {runs} runs in metrics.json" if runs else "") + (
+        f"; figures in {figures}" if figures.is_dir() else "")
+
+
+def _band_means(metrics, h5_path):
+    """`` (r the mean of N bands', a to b)`` for a result of several bands; else ``''``.
+    The bands are those of ``reconstruction.h5``; the per-band r, ``metrics['bands']``."""
+    import h5py
+
+    try:
+        with h5py.File(h5_path, "r") as f:
+            n = len(f.attrs["bands"])
+    except (OSError, KeyError):
+        return ""
+    if n < 2:
+        return ""
+    per_band = metrics.get("bands") if isinstance(metrics.get("bands"), dict) else {}
+    r = [b["pearson_r"] for b in per_band.values()
+         if isinstance(b, dict) and b.get("pearson_r") is not None]
+    return f" (r the mean of {n} bands'" + (f", {min(r):.3f} to {max(r):.3f})" if r else ")")

@@ -368,12 +368,12 @@ def test_force_recomputes_every_stage_and_no_figures_means_no_folder(tmp_path):
 
 
 def test_summary_names_the_uniform_fit(tmp_path):
-    from moonshine.cli import _result_summary
+    from moonshine.tables import result_summary
 
     path = tmp_path / "metrics.json"
     path.write_text('{"psnr_db": 20.5, "pearson_r": 0.25, "uniform_fit": {"psnr_db": 12.345}}')
     assert "PSNR 20.50 dB, r = 0.250 (a uniform map fitted to the data: 12.35 dB)" in \
-        _result_summary(path)
+        result_summary(path)
 
 
 def test_earthshine_refuses_a_scene_brdf_its_kernel_ignores(tmp_path):

@@ -113,7 +113,7 @@ def test_a_pixel_never_seen_is_reported_as_such(tmp_path, monkeypatch):
     assert pts[1]["peak_offset_deg"] is None
     assert pts[0]["spread_deg"] > 0 and pts[0]["peak_offset_deg"] is not None
     figs = []
-    monkeypatch.setattr(plots, "_save", lambda fig, path: figs.append(fig) or path)
+    monkeypatch.setattr(plots, "save", lambda fig, path: figs.append(fig) or path)
     resolution_figure(tmp_path / "r.png", GRID, res)
     psf_panel = figs[0].axes[1]  # the maps come before their colour bars
     assert [t.get_text() for t in psf_panel.texts] == ["never seen"]

@@ -21,7 +21,7 @@ def test_clipped_scale_is_announced():
 def _drawn(monkeypatch, make):
     """The figure ``make`` draws, kept open instead of saved."""
     figs = []
-    monkeypatch.setattr(plots, "_save", lambda fig, path: figs.append(fig) or path)
+    monkeypatch.setattr(plots, "save", lambda fig, path: figs.append(fig) or path)
     make()
     return figs[0]
 

@@ -236,7 +236,7 @@ def test_leaving_a_scene_out_keeps_the_others_noise():
     list: the pinhole scores the same alone and after the sphere (one noise reference,
     the sphere's image, in both)."""
     def pinhole(scenes):
-        m = sa.run({**SMALL, "scenes": scenes, "priors": ["gaussian"]}, [30.0], seed=3)
+        m = sa.run({**SMALL, "scenes": scenes, "priors": ["gaussian"]}, [60.0], seed=3)
         return [r["psnr_db"] for r in m["runs"] if r.get("scene") == "pinhole"
                 and "noise_psnr_db" in r]
 
