@@ -23,6 +23,8 @@ noise shape ``C0`` and the strength: it is a property of the experiment.
 import numpy as np
 import scipy.linalg as sl
 
+from .grids import great_circle_rad
+
 #: Largest grid for the dense resolution matrix (an ``n^3`` solve and ``8 n^2`` bytes:
 #: 2250 pixels take about 1 s, 10,000 about a minute and 800 MB).
 MAX_PIXELS = 10_000
@@ -95,8 +97,6 @@ def resolution_of(AtA, P, grid=None, pixels=None):
 
 
 def _spreads(grid, psf, pixels):
-    from .grids import great_circle_rad
-
     dist = np.degrees(great_circle_rad(grid.normals[pixels], grid.normals))  # (k, n_pix)
     w = psf**2 * grid.solid_angle[None, :]
     spread = np.sqrt(np.sum(w * dist**2, axis=1) / np.maximum(np.sum(w, axis=1), 1e-300))

@@ -6,6 +6,8 @@ of the bands'.  ``mask`` (n_pix,) selects the pixels scored, usually
 those the observations see (:func:`coverage_mask`); all bands share it.
 """
 
+from functools import lru_cache
+
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
@@ -91,16 +93,19 @@ def ssim_map(img1, img2, sigma=1.5, data_range=1.0, k1=0.01, k2=0.03):
     return ((2 * mx * my + c1) * (2 * cxy + c2)) / ((mx * mx + my * my + c1) * (vx + vy + c2))
 
 
+@lru_cache(maxsize=8)
 def _healpix_image(grid):
-    """``(n_lon, n_lat, factor)``: the lat-lon image SSIM runs on for a HEALPix grid, at
-    ``factor`` times ``4 nside x 2 nside`` (about the grid's own resolution, so that the
+    """``(n_lon, n_lat, factor, pix)``: the lat-lon image SSIM runs on for a HEALPix grid,
+    at ``factor`` times ``4 nside x 2 nside`` (about the grid's own resolution, so that the
     windows span cells, not the inside of one), the least power of 2 at which its cell
-    centres fall in every pixel: at 1, its 2 nside rows miss half the 4 nside - 1 rings."""
+    centres fall in every pixel (at 1, its 2 nside rows miss half the 4 nside - 1 rings),
+    and the pixel of each image cell, raveled."""
     factor = 1
     while True:
         n_lon, n_lat = 4 * grid.nside * factor, 2 * grid.nside * factor
-        if len(np.unique(grid.to_image(np.arange(grid.n_pix), n_lon, n_lat))) == grid.n_pix:
-            return n_lon, n_lat, factor
+        pix = grid.to_image(np.arange(grid.n_pix), n_lon, n_lat).ravel()
+        if len(np.unique(pix)) == grid.n_pix:
+            return n_lon, n_lat, factor, pix
         factor *= 2
 
 
@@ -121,10 +126,9 @@ def ssim(x_hat, x_true, grid, mask=None, sigma=1.5, **kw):
     if grid.kind != "healpix":
         s = ssim_map(grid.to_image(a), grid.to_image(b), sigma=sigma, **kw)
         return float(s[:, grid.to_image(sel)].mean())
-    n_lon, n_lat, factor = _healpix_image(grid)
+    n_lon, n_lat, factor, pix = _healpix_image(grid)
     s = ssim_map(grid.to_image(a, n_lon, n_lat), grid.to_image(b, n_lon, n_lat),
                  sigma=sigma * factor, **kw)
-    pix = grid.to_image(np.arange(grid.n_pix), n_lon, n_lat).ravel()
     count = np.bincount(pix, minlength=grid.n_pix)
     per_pixel = np.stack([np.bincount(pix, band.ravel(), grid.n_pix) for band in s]) / count
     return float(per_pixel[:, sel].mean())
@@ -228,3 +232,14 @@ def summarize_realizations(results, spread_keys=("psnr_db", "pearson_r", "ssim")
             spread[key] = {"std": std, "sem": float(std / np.sqrt(len(v))), "min": float(v.min()),
                            "max": float(v.max()), "n": len(v)}
     return mean_of(results), spread
+
+
+def realization_entry(results, spread_keys, keep=("strength",)):
+    """One run's entry over its independent realizations ``results``: the means and
+    ``spread`` of :func:`summarize_realizations`, ``realizations`` (their number) and
+    ``per_realization``, each repeat's index with its ``spread_keys`` and ``keep``."""
+    mean, spread = summarize_realizations(results, spread_keys)
+    return {**mean, "realizations": len(results), "spread": spread,
+            "per_realization": [{"realization": j, **{q: r[q] for q in spread_keys + keep
+                                                      if q in r}}
+                                for j, r in enumerate(results)]}

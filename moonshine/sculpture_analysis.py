@@ -32,7 +32,7 @@ from moonshine.config import Sculpture
 from moonshine.grids import coarsen, make_grid, unit_vectors
 from moonshine.inference import accumulate, gaussian_posterior, gaussian_precision, row_chunks
 from moonshine.inference import sparse_map as _sparse_map
-from moonshine.metrics import pearson_r, psnr_db, ssim, summarize_realizations
+from moonshine.metrics import pearson_r, psnr_db, realization_entry, ssim
 from moonshine.transport import SCULPTURE_SCENES
 from moonshine.transport import sculpture as sc
 
@@ -230,11 +230,7 @@ def evaluate(section, psnr_db_list, seed, realizations=1):
                 if realizations == 1:
                     recon.append(entries[0])
                     continue
-                mean, spread = summarize_realizations(entries, SPREAD_KEYS)
-                recon.append({**mean, "realizations": realizations, "spread": spread,
-                              "per_realization": [{"realization": j, **{q: e[q] for q in
-                                                   SPREAD_KEYS + ("strength",)}}
-                                                  for j, e in enumerate(entries)]})
+                recon.append(realization_entry(entries, SPREAD_KEYS))
     metrics = {
         "runs": runs + recon,
         "noise_reference": cfg["noise_reference"],

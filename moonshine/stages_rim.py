@@ -154,7 +154,7 @@ def rim_reconstruct_stage(ctx, out):
 
 def _combine_realizations(ctx, metrics):
     """Each run's metrics become their mean over the realizations (in place)."""
-    from .metrics import summarize_realizations
+    from .metrics import realization_entry, summarize_realizations
 
     rc = ctx.inputs["reconstruct"]
     if "x_hat_realizations" not in rc:
@@ -175,11 +175,7 @@ def _combine_realizations(ctx, metrics):
         per = [run] + [{"noise_psnr_db": run["noise_psnr_db"],
                         **score(x_r[j, k], x_true, grid, coverage)[0],
                         "strength": strengths[j][k]} for j in range(len(x_r))]
-        mean, spread = summarize_realizations(per, SPREAD_KEYS)
-        combined.append({**mean, "realizations": len(per), "spread": spread,
-                         "per_realization": [{"realization": j, **{q: p[q] for q in
-                                                                   SPREAD_KEYS + ("strength",)}}
-                                             for j, p in enumerate(per)]})
+        combined.append(realization_entry(per, SPREAD_KEYS))
     for key in ("psnr_db", "pearson_r", "ssim", "regions", "hemispheres", "all_pixels",
                 "strength"):
         metrics[key] = combined[0][key]
